@@ -1,0 +1,1 @@
+"""Fleet side: zenoh bus, SITL fleet launcher, recorder, mission report, and the CLI."""

@@ -1,0 +1,17 @@
+"""`sunpatrol targets`: not built yet (issue #5)."""
+
+from __future__ import annotations
+
+import argparse
+
+from autonomy.errors import UserError
+
+HELP = "Run the ground-target emulator: publishes target state and predicted trajectories on the fleet bus."
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("args", nargs=argparse.REMAINDER)
+
+
+def run(args: argparse.Namespace) -> int:
+    raise UserError("this command is not available yet (planned in issue #5)")
