@@ -1,0 +1,360 @@
+"""In-process mission simulation: every UAV of a scenario over [0, T] on one fixed time grid.
+
+No sockets, no clock reads, no global RNG. Each tick k (t_k = k * dt):
+
+1. coverage s_j(t_k) (eq. 11) for all U x N pairs at once: horizontal distance <= R, then
+   camera LoS only for the pairs within R;
+2. the shared status (the paper's full information sharing, section 4.4): any target covered
+   by any UAV at t_k is visited for every UAV at t_k, before anyone decides;
+3. each UAV's pilot (the per-UAV decision logic, `autonomy.navigator`) returns the command for
+   [t_k, t_k+1], seeing all UAV states, the shared visit status and the other UAVs' claims;
+4. the shared physics `autonomy.vehicle.step` (the same step the SITL emulator uses) moves each
+   UAV, updates sun exposure and battery.
+
+Visits are stretches of consecutive covered samples; the revisit time is eq. 12 by
+`autonomy.coverage`. Determinism: all randomness comes from `np.random.default_rng(seed)`'s
+children, one per UAV in index order, so a seed gives the same run whatever else is going on.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+
+from autonomy.coverage import Visit, max_gap_with_ends_s, merge_visits, revisit_time
+from autonomy.rundir import TargetSample, UavSample, VisitRecord
+from autonomy.scenario import Scenario, UavSpec
+from autonomy.trajectory import Trajectory
+from autonomy.vehicle import UnicycleCommand, VehicleModel, VehicleState, step
+from autonomy.world import World
+
+DEFAULT_DT_S = 0.25
+# A visit stretch ends when a sample is not covered; consecutive covered samples are dt apart,
+# one missed sample makes a 2 dt gap. Merging at 1.5 dt sits safely between the two whatever
+# the rounding of the sample times.
+MERGE_GAP_FACTOR = 1.5
+
+
+# --- what a pilot sees and returns --------------------------------------------------------------
+
+@dataclass(frozen=True)
+class FleetView:
+    """What UAV `uav_index` knows at `t_s`: every UAV's state, the shared target status and
+    the other UAVs' claims (full information sharing)."""
+
+    t_s: float
+    uav_index: int
+    states: tuple[VehicleState, ...]
+    last_visit_s: tuple[float | None, ...]   # per target: last covered sample, None if never
+    covered_now: tuple[bool, ...]            # per target: s_j(t) (any UAV)
+    covered_by_me: tuple[bool, ...]          # per target: covered by this UAV at t
+    claims: tuple[int | None, ...]           # per UAV: target index it pursues, None if none
+
+
+@dataclass(frozen=True)
+class PlannerStats:
+    """Planner figures of one UAV over a mission."""
+
+    plans: int = 0
+    failures: int = 0
+    nodes: int = 0
+    plan_times_s: tuple[float, ...] = ()
+
+
+class Pilot(Protocol):
+    """The per-UAV decision logic the simulator drives."""
+
+    def update(self, view: FleetView) -> UnicycleCommand: ...
+
+    @property
+    def claim(self) -> int | None: ...
+
+    def stats(self) -> PlannerStats: ...
+
+
+PilotFactory = Callable[[Scenario, World, tuple[Trajectory, ...], int, np.random.Generator], Pilot]
+
+
+class Recorder(Protocol):
+    """Where samples go (`autonomy.rundir.RunWriter` implements it)."""
+
+    def uav_sample(self, uav_id: int, s: UavSample) -> None: ...
+
+    def target_sample(self, target_id: int, s: TargetSample) -> None: ...
+
+    def visit(self, v: VisitRecord) -> None: ...
+
+
+# --- results -----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class UavSummary:
+    id: int
+    distance_m: float
+    energy_used_j: float           # integral of P(v) dt
+    energy_harvested_j: float      # integral of P_sun b(t) dt (incl. what a full battery wastes)
+    start_energy_j: float
+    final_energy_j: float
+    min_energy_j: float
+    shadow_time_s: float
+    collisions: int                # entries into a building (eq. 7); must be 0
+    time_in_building_s: float
+    min_separation_m: float        # closest approach to another UAV (inf with one UAV)
+    planner: PlannerStats
+
+
+@dataclass(frozen=True)
+class TargetSummary:
+    id: int
+    visits: tuple[Visit, ...]      # merged over all UAVs
+    revisit_s: float               # eq. 12 with the paper's end rules
+    max_gap_with_ends_s: float     # longest uncovered stretch of [0, T] incl. start and end
+
+
+@dataclass(frozen=True)
+class MissionResult:
+    scenario: str
+    seed: int
+    policy: str
+    duration_s: float
+    dt_s: float
+    uavs: tuple[UavSummary, ...]
+    targets: tuple[TargetSummary, ...]
+    coverage_t_s: np.ndarray = field(repr=False)      # (K+1,) sample times
+    coverage: np.ndarray = field(repr=False)          # (K+1, N) bool s_j(t_k)
+
+    @property
+    def max_revisit_s(self) -> float:
+        return max((t.revisit_s for t in self.targets), default=0.0)
+
+    @property
+    def mean_revisit_s(self) -> float:
+        return float(np.mean([t.revisit_s for t in self.targets])) if self.targets else 0.0
+
+    @property
+    def max_gap_with_ends_s(self) -> float:
+        return max((t.max_gap_with_ends_s for t in self.targets), default=0.0)
+
+    @property
+    def planner(self) -> PlannerStats:
+        times = tuple(x for u in self.uavs for x in u.planner.plan_times_s)
+        return PlannerStats(sum(u.planner.plans for u in self.uavs),
+                            sum(u.planner.failures for u in self.uavs),
+                            sum(u.planner.nodes for u in self.uavs), times)
+
+    @property
+    def collisions(self) -> int:
+        return sum(u.collisions for u in self.uavs)
+
+
+def vehicle_model(spec: UavSpec) -> VehicleModel:
+    return VehicleModel(max_speed_m_s=spec.max_speed_m_s,
+                        max_yaw_rate_rad_s=spec.max_yaw_rate_rad_s,
+                        battery_capacity_j=spec.battery_capacity_j,
+                        power=spec.power, solar=spec.solar)
+
+
+def initial_state(spec: UavSpec, altitude_m: float) -> VehicleState:
+    return VehicleState(t_s=0.0, east_m=spec.start.east_m, north_m=spec.start.north_m,
+                        up_m=altitude_m, heading_rad=spec.start.heading_rad,
+                        energy_j=spec.start_energy_j)
+
+
+def coverage_matrix(world: World, uav_xy: np.ndarray, target_xy: np.ndarray,
+                    radius_m: np.ndarray) -> np.ndarray:
+    """(U, N) Definition 1: within R horizontally, and camera LoS (tested only where in range,
+    the expensive part)."""
+    d = np.linalg.norm(uav_xy[:, None, :] - target_xy[None, :, :], axis=-1)
+    near = d <= radius_m[:, None]
+    if near.any():
+        ui, tj = np.nonzero(near)
+        near[ui, tj] = world.camera_los(uav_xy[ui], target_xy[tj])
+    return near
+
+
+def simulate(scenario: Scenario, pilot_factory: PilotFactory, *, seed: int,
+             policy: str | None = None, dt_s: float = DEFAULT_DT_S,
+             world: World | None = None, recorder: Recorder | None = None,
+             progress: Callable[[float], None] | None = None) -> MissionResult:
+    """Run the mission. `progress(fraction)` is called once per tick (the caller throttles)."""
+    if not (dt_s > 0.0 and math.isfinite(dt_s)):
+        raise ValueError(f"dt_s must be a positive number, got {dt_s}")
+    world = world if world is not None else World.from_scenario(scenario)
+    policy = policy or scenario.planner.policy
+    uav_specs, target_specs = scenario.uavs, scenario.targets
+    n_uav, n_tgt = len(uav_specs), len(target_specs)
+    trajectories = tuple(Trajectory.from_spec(t) for t in target_specs)
+    rngs = np.random.default_rng(seed).spawn(n_uav)
+    pilots = [pilot_factory(scenario, world, trajectories, i, rngs[i]) for i in range(n_uav)]
+    models = [vehicle_model(u) for u in uav_specs]
+    states = [initial_state(u, scenario.altitude_m) for u in uav_specs]
+    radius = np.array([u.footprint_radius_m for u in uav_specs], dtype=float)
+
+    n_ticks = max(1, int(round(scenario.duration_s / dt_s)))
+    t_grid = np.arange(n_ticks + 1, dtype=float) * dt_s
+    # Targets' true positions at every tick, (K+1, N, 2), one vectorised lookup per target.
+    target_xy = (np.stack([tr.positions(t_grid) for tr in trajectories], axis=1)
+                 if n_tgt else np.zeros((n_ticks + 1, 0, 2)))
+
+    coverage = np.zeros((n_ticks + 1, n_tgt), dtype=bool)
+    open_since = np.full((n_uav, n_tgt), np.nan)    # start of each (uav, target) open stretch
+    last_visit: list[float | None] = [None] * n_tgt
+
+    distance = np.zeros(n_uav)
+    used = np.zeros(n_uav)
+    harvested = np.zeros(n_uav)
+    min_energy = np.array([s.energy_j for s in states])
+    shadow = np.zeros(n_uav)
+    in_building_s = np.zeros(n_uav)
+    collisions = np.zeros(n_uav, dtype=int)
+    was_inside = np.zeros(n_uav, dtype=bool)
+    min_sep = np.full(n_uav, np.inf)
+
+    for k in range(n_ticks + 1):
+        t_s = float(t_grid[k])
+        uav_xy = np.array([[s.east_m, s.north_m] for s in states])
+        cov = coverage_matrix(world, uav_xy, target_xy[k], radius) if n_tgt else \
+            np.zeros((n_uav, 0), dtype=bool)
+        coverage[k] = cov.any(axis=0)
+        for j in np.flatnonzero(coverage[k]):
+            last_visit[j] = t_s
+        if recorder is not None:
+            _record_samples(recorder, scenario, states, target_xy[k], t_s)
+            _record_visits(recorder, scenario, cov, open_since, t_s, t_grid[k - 1] if k else 0.0)
+        if n_uav > 1:
+            diff = uav_xy[:, None, :] - uav_xy[None, :, :]
+            sep = np.linalg.norm(diff, axis=-1) + np.diag(np.full(n_uav, np.inf))
+            min_sep = np.minimum(min_sep, sep.min(axis=1))
+        if progress is not None:
+            progress(k / n_ticks)
+        if k == n_ticks:
+            break
+
+        claims = tuple(p.claim for p in pilots)
+        commands = []
+        for i, pilot in enumerate(pilots):
+            view = FleetView(t_s, i, tuple(states), tuple(last_visit),
+                             tuple(bool(c) for c in coverage[k]), tuple(bool(c) for c in cov[i]),
+                             claims)
+            commands.append(pilot.update(view))
+        new_states = [step(s, c, dt_s, m, world) for s, c, m in zip(states, commands, models)]
+        states = new_states
+        for i, s in enumerate(states):
+            distance[i] += abs(s.speed_m_s) * dt_s
+            used[i] += s.power_w * dt_s
+            harvested[i] += s.solar_w * dt_s
+            min_energy[i] = min(min_energy[i], s.energy_j)
+            if not s.sunlit:
+                shadow[i] += dt_s
+        inside = world.inside_building(np.array([[s.east_m, s.north_m, s.up_m] for s in states]))
+        in_building_s += inside * dt_s
+        collisions += inside & ~was_inside
+        was_inside = inside
+
+    if recorder is not None:
+        # Stretches still open at T end at the last sample.
+        _record_visits(recorder, scenario, np.zeros((n_uav, n_tgt), dtype=bool), open_since,
+                       float(t_grid[-1]) + dt_s, float(t_grid[-1]))
+
+    merge_gap = MERGE_GAP_FACTOR * dt_s
+    targets = []
+    for j, spec in enumerate(target_specs):
+        visits = tuple(merge_visits(_stretches(t_grid, coverage[:, j]), merge_gap))
+        targets.append(TargetSummary(spec.id, visits,
+                                     revisit_time(visits, scenario.duration_s),
+                                     max_gap_with_ends_s(visits, scenario.duration_s)))
+    uavs = tuple(UavSummary(
+        id=spec.id, distance_m=float(distance[i]), energy_used_j=float(used[i]),
+        energy_harvested_j=float(harvested[i]), start_energy_j=spec.start_energy_j,
+        final_energy_j=float(states[i].energy_j), min_energy_j=float(min_energy[i]),
+        shadow_time_s=float(shadow[i]), collisions=int(collisions[i]),
+        time_in_building_s=float(in_building_s[i]), min_separation_m=float(min_sep[i]),
+        planner=pilots[i].stats()) for i, spec in enumerate(uav_specs))
+    return MissionResult(scenario.name, seed, policy, scenario.duration_s, dt_s, uavs,
+                         tuple(targets), t_grid, coverage)
+
+
+def _stretches(t_grid: np.ndarray, flags: np.ndarray) -> list[Visit]:
+    edges = np.diff(np.concatenate([[False], flags, [False]]).astype(np.int8))
+    starts = np.flatnonzero(edges == 1)
+    ends = np.flatnonzero(edges == -1) - 1
+    return [Visit(float(t_grid[a]), float(t_grid[b])) for a, b in zip(starts, ends)]
+
+
+def _record_samples(recorder: Recorder, scenario: Scenario, states: Sequence[VehicleState],
+                    target_xy: np.ndarray, t_s: float) -> None:
+    for spec, s in zip(scenario.uavs, states):
+        recorder.uav_sample(spec.id, UavSample(t_s, s.east_m, s.north_m, s.up_m, s.heading_rad,
+                                               s.speed_m_s, s.yaw_rate_rad_s, s.energy_j,
+                                               s.solar_w, s.sunlit))
+    for spec, (x, y) in zip(scenario.targets, target_xy):
+        recorder.target_sample(spec.id, TargetSample(t_s, float(x), float(y)))
+
+
+def _record_visits(recorder: Recorder, scenario: Scenario, cov: np.ndarray,
+                   open_since: np.ndarray, t_s: float, t_prev_s: float) -> None:
+    """Open a stretch where coverage starts, write it out where it stops (ending at the
+    previous sample, the last covered one)."""
+    starting = cov & np.isnan(open_since)
+    ending = ~cov & ~np.isnan(open_since)
+    for i, j in zip(*np.nonzero(ending)):
+        recorder.visit(VisitRecord(float(open_since[i, j]), scenario.targets[j].id,
+                                   scenario.uavs[i].id, t_prev_s))
+        open_since[i, j] = np.nan
+    open_since[starting] = t_s
+
+
+def percentile(values: Sequence[float], q: float) -> float | None:
+    return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else None
+
+
+def report_dict(result: MissionResult, *, scenario_file: str | None = None) -> dict:
+    """report.json (spec: docs/outputs.md)."""
+    p = result.planner
+    return {
+        "scenario": result.scenario,
+        "scenario_file": scenario_file,
+        "seed": result.seed,
+        "policy": result.policy,
+        "duration_s": result.duration_s,
+        "dt_s": result.dt_s,
+        "max_revisit_s": result.max_revisit_s,
+        "mean_revisit_s": result.mean_revisit_s,
+        "max_gap_with_ends_s": result.max_gap_with_ends_s,
+        "collisions": result.collisions,
+        "targets": [{
+            "id": t.id,
+            "revisit_s": t.revisit_s,
+            "max_gap_with_ends_s": t.max_gap_with_ends_s,
+            "visits": len(t.visits),
+            "visit_times_s": [v.start_s for v in t.visits],
+            "visit_intervals_s": [[v.start_s, v.end_s] for v in t.visits],
+        } for t in result.targets],
+        "uavs": [{
+            "id": u.id,
+            "distance_m": u.distance_m,
+            "energy_used_j": u.energy_used_j,
+            "energy_harvested_j": u.energy_harvested_j,
+            "start_energy_j": u.start_energy_j,
+            "final_energy_j": u.final_energy_j,
+            "min_battery_j": u.min_energy_j,
+            "shadow_time_s": u.shadow_time_s,
+            "collisions": u.collisions,
+            "time_in_building_s": u.time_in_building_s,
+            "min_separation_m": u.min_separation_m if math.isfinite(u.min_separation_m) else None,
+            "plans": u.planner.plans,
+            "plan_failures": u.planner.failures,
+        } for u in result.uavs],
+        "planner": {
+            "plans": p.plans,
+            "failures": p.failures,
+            "failure_rate": (p.failures / p.plans) if p.plans else 0.0,
+            "nodes": p.nodes,
+            "plan_time_p50_s": percentile(p.plan_times_s, 50),
+            "plan_time_p95_s": percentile(p.plan_times_s, 95),
+            "plan_time_max_s": max(p.plan_times_s) if p.plan_times_s else None,
+        },
+    }
