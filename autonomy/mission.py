@@ -203,19 +203,15 @@ def simulate(scenario: Scenario, pilot_factory: PilotFactory, *, seed: int,
     open_since = np.full((n_uav, n_tgt), np.nan)    # start of each (uav, target) open stretch
     last_visit: list[float | None] = [None] * n_tgt
 
-    distance = np.zeros(n_uav)
-    used = np.zeros(n_uav)
-    harvested = np.zeros(n_uav)
-    min_energy = np.array([s.energy_j for s in states])
-    shadow = np.zeros(n_uav)
-    in_building_s = np.zeros(n_uav)
-    collisions = np.zeros(n_uav, dtype=int)
-    was_inside = np.zeros(n_uav, dtype=bool)
-    min_sep = np.full(n_uav, np.inf)
+    # Per tick and UAV: the state at t_k, kept as numbers for the vectorised summaries below
+    # (one batched building query for the whole run instead of one per tick).
+    hist = np.zeros((n_ticks + 1, n_uav, len(_HIST)))
 
     for k in range(n_ticks + 1):
         t_s = float(t_grid[k])
-        uav_xy = np.array([[s.east_m, s.north_m] for s in states])
+        hist[k] = [[s.east_m, s.north_m, s.up_m, s.speed_m_s, s.power_w, s.solar_w,
+                    float(s.sunlit), s.energy_j] for s in states]
+        uav_xy = hist[k, :, :2]
         cov = coverage_matrix(world, uav_xy, target_xy[k], radius) if n_tgt else \
             np.zeros((n_uav, 0), dtype=bool)
         coverage[k] = cov.any(axis=0)
@@ -224,35 +220,18 @@ def simulate(scenario: Scenario, pilot_factory: PilotFactory, *, seed: int,
         if recorder is not None:
             _record_samples(recorder, scenario, states, target_xy[k], t_s)
             _record_visits(recorder, scenario, cov, open_since, t_s, t_grid[k - 1] if k else 0.0)
-        if n_uav > 1:
-            diff = uav_xy[:, None, :] - uav_xy[None, :, :]
-            sep = np.linalg.norm(diff, axis=-1) + np.diag(np.full(n_uav, np.inf))
-            min_sep = np.minimum(min_sep, sep.min(axis=1))
         if progress is not None:
             progress(k / n_ticks)
         if k == n_ticks:
             break
-
         claims = tuple(p.claim for p in pilots)
-        commands = []
-        for i, pilot in enumerate(pilots):
-            view = FleetView(t_s, i, tuple(states), tuple(last_visit),
-                             tuple(bool(c) for c in coverage[k]), tuple(bool(c) for c in cov[i]),
-                             claims)
-            commands.append(pilot.update(view))
-        new_states = [step(s, c, dt_s, m, world) for s, c, m in zip(states, commands, models)]
-        states = new_states
-        for i, s in enumerate(states):
-            distance[i] += abs(s.speed_m_s) * dt_s
-            used[i] += s.power_w * dt_s
-            harvested[i] += s.solar_w * dt_s
-            min_energy[i] = min(min_energy[i], s.energy_j)
-            if not s.sunlit:
-                shadow[i] += dt_s
-        inside = world.inside_building(np.array([[s.east_m, s.north_m, s.up_m] for s in states]))
-        in_building_s += inside * dt_s
-        collisions += inside & ~was_inside
-        was_inside = inside
+        shared = tuple(bool(c) for c in coverage[k])
+        visits_now = tuple(last_visit)
+        all_states = tuple(states)
+        commands = [pilot.update(FleetView(t_s, i, all_states, visits_now, shared,
+                                           tuple(bool(c) for c in cov[i]), claims))
+                    for i, pilot in enumerate(pilots)]
+        states = [step(s, c, dt_s, m, world) for s, c, m in zip(states, commands, models)]
 
     if recorder is not None:
         # Stretches still open at T end at the last sample.
@@ -266,15 +245,45 @@ def simulate(scenario: Scenario, pilot_factory: PilotFactory, *, seed: int,
         targets.append(TargetSummary(spec.id, visits,
                                      revisit_time(visits, scenario.duration_s),
                                      max_gap_with_ends_s(visits, scenario.duration_s)))
-    uavs = tuple(UavSummary(
-        id=spec.id, distance_m=float(distance[i]), energy_used_j=float(used[i]),
-        energy_harvested_j=float(harvested[i]), start_energy_j=spec.start_energy_j,
-        final_energy_j=float(states[i].energy_j), min_energy_j=float(min_energy[i]),
-        shadow_time_s=float(shadow[i]), collisions=int(collisions[i]),
-        time_in_building_s=float(in_building_s[i]), min_separation_m=float(min_sep[i]),
-        planner=pilots[i].stats()) for i, spec in enumerate(uav_specs))
+    uavs = _uav_summaries(uav_specs, hist, dt_s, world, [p.stats() for p in pilots])
     return MissionResult(scenario.name, seed, policy, scenario.duration_s, dt_s, uavs,
                          tuple(targets), t_grid, coverage)
+
+
+_HIST = ("east_m", "north_m", "up_m", "speed_m_s", "power_w", "solar_w", "sunlit", "energy_j")
+_H = {name: n for n, name in enumerate(_HIST)}
+
+
+def _uav_summaries(specs: Sequence[UavSpec], hist: np.ndarray, dt_s: float, world: World,
+                   stats: Sequence[PlannerStats]) -> tuple[UavSummary, ...]:
+    """Per-UAV figures from the (K+1, U, fields) history. Row 0 is the start state; the speed,
+    power and solar power of row k > 0 were applied over [t_k-1, t_k]."""
+    n_rows, n_uav, _ = hist.shape
+    applied = hist[1:]
+    pos = hist[:, :, [_H["east_m"], _H["north_m"], _H["up_m"]]]
+    inside = world.inside_building(pos.reshape(-1, 3)).reshape(n_rows, n_uav)
+    entries = np.diff(np.concatenate([np.zeros((1, n_uav), dtype=bool), inside]).astype(np.int8),
+                      axis=0) == 1
+    if n_uav > 1:
+        xy = pos[:, :, :2]
+        sep = np.linalg.norm(xy[:, :, None, :] - xy[:, None, :, :], axis=-1)
+        sep[:, np.arange(n_uav), np.arange(n_uav)] = np.inf
+        min_sep = sep.min(axis=(0, 2))
+    else:
+        min_sep = np.full(n_uav, np.inf)
+    return tuple(UavSummary(
+        id=spec.id,
+        distance_m=float(np.abs(applied[:, i, _H["speed_m_s"]]).sum() * dt_s),
+        energy_used_j=float(applied[:, i, _H["power_w"]].sum() * dt_s),
+        energy_harvested_j=float(applied[:, i, _H["solar_w"]].sum() * dt_s),
+        start_energy_j=float(hist[0, i, _H["energy_j"]]),
+        final_energy_j=float(hist[-1, i, _H["energy_j"]]),
+        min_energy_j=float(hist[:, i, _H["energy_j"]].min()),
+        shadow_time_s=float((applied[:, i, _H["sunlit"]] < 0.5).sum() * dt_s),
+        collisions=int(entries[:, i].sum()),
+        time_in_building_s=float(inside[1:, i].sum() * dt_s),
+        min_separation_m=float(min_sep[i]),
+        planner=stats[i]) for i, spec in enumerate(specs))
 
 
 def _stretches(t_grid: np.ndarray, flags: np.ndarray) -> list[Visit]:
