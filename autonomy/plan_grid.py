@@ -1,0 +1,132 @@
+"""A conservative occupancy grid for the planner's motion check.
+
+The exact checks of `autonomy.world.World` cost a fraction of a millisecond per call; an RRT
+makes hundreds of calls per plan. `GridMotionCheck` answers the same question ("does this
+segment stay in D, clear of buildings taller than z and out of shadow?") with table look-ups,
+and errs only on the safe side:
+
+- a cell is *free* when the disc of radius rho = cell * sqrt(2) / 2 + spacing / 2 around its
+  centre misses both the grown obstacles and the shadows (shapely: the centre lies outside the
+  invalid set grown by rho);
+- a segment is sampled every <= `spacing_m`; every point of it lies within spacing / 2 of a
+  sample, every sample within cell * sqrt(2) / 2 of its cell's centre, so if all sampled cells are
+  free the whole segment is clear of the invalid set.
+
+So a grid-valid motion is a world-valid motion; the price is up to about rho + cell (~4-5 m
+with the defaults) of extra clearance from shadows and obstacles, and passages narrower than
+that are closed. One grid per sun state, built on first use (tens of milliseconds for 1 km^2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+
+_QUAD_SEGS = 4
+
+
+@dataclass(frozen=True)
+class _Grid:
+    east0_m: float
+    north0_m: float
+    cell_m: float
+    free: np.ndarray         # (nx, ny) bool; cell (i, j) spans east0 + i*cell ...
+
+    def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        i = np.floor((x - self.east0_m) / self.cell_m)
+        j = np.floor((y - self.north0_m) / self.cell_m)
+        nx, ny = self.free.shape
+        inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
+        out = np.zeros(x.shape, dtype=bool)
+        out[inside] = self.free[i[inside].astype(np.intp), j[inside].astype(np.intp)]
+        return out
+
+
+class GridMotionCheck:
+    """A `autonomy.rrt.MotionCheck` backed by conservative grids of one world (see module)."""
+
+    def __init__(self, world, cell_m: float = 2.0, spacing_m: float = 2.0) -> None:
+        if cell_m <= 0 or spacing_m <= 0:
+            raise ValueError("cell_m and spacing_m must be positive")
+        self.world = world
+        self.cell_m = float(cell_m)
+        self.spacing_m = float(spacing_m)
+        self.margin_m = self.cell_m * math.sqrt(0.5) + 0.5 * self.spacing_m
+        self._grids: dict[object, _Grid] = {}
+        self._sun_by_t: dict[float, object] = {}
+        self._obstacles_grown = None
+
+    def _sun(self, t_s: float):
+        sun = self._sun_by_t.get(t_s)
+        if sun is None:
+            sun = self.world.sun_state(t_s)
+            self._sun_by_t[t_s] = sun
+        return sun
+
+    def grid(self, t_s: float) -> _Grid:
+        sun = self._sun(float(t_s))
+        grid = self._grids.get(sun)
+        if grid is None:
+            grid = self._build(float(t_s), sun)
+            self._grids[sun] = grid
+        return grid
+
+    def _build(self, t_s: float, sun) -> _Grid:
+        a = self.world.area
+        c = self.cell_m
+        nx = max(1, int(math.ceil((a.east_max_m - a.east_min_m) / c)))
+        ny = max(1, int(math.ceil((a.north_max_m - a.north_min_m) / c)))
+        if sun.elevation_rad <= 0.0:
+            return _Grid(a.east_min_m, a.north_min_m, c, np.zeros((nx, ny), dtype=bool))
+        cx = a.east_min_m + c * (np.arange(nx) + 0.5)
+        cy = a.north_min_m + c * (np.arange(ny) + 0.5)
+        gx, gy = np.meshgrid(cx, cy, indexing="ij")
+        if self._obstacles_grown is None:
+            self._obstacles_grown = _grown(self.world.obstacles, self.margin_m)
+        free = np.ones(gx.shape, dtype=bool)
+        for geom in (self._obstacles_grown, _grown(self.world.shadows(t_s), self.margin_m)):
+            if geom is not None:
+                free &= ~shapely.intersects_xy(geom, gx, gy)
+        return _Grid(a.east_min_m, a.north_min_m, c, free)
+
+    def in_area(self, xy: np.ndarray) -> np.ndarray:
+        return self.world.in_area(xy)
+
+    def __call__(self, a_xy: np.ndarray, b_xy: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        a_xy = np.asarray(a_xy, dtype=float).reshape(-1, 2)
+        b_xy = np.asarray(b_xy, dtype=float).reshape(-1, 2)
+        n = len(a_xy)
+        if n == 0:
+            return np.zeros(0, dtype=bool)
+        t = np.broadcast_to(np.asarray(t_s, dtype=float), (n,))
+        ok = self.world.in_area(a_xy) & self.world.in_area(b_xy)
+        seg_len = np.hypot(*(b_xy - a_xy).T)
+        m = int(np.ceil(np.nanmax(np.where(np.isfinite(seg_len), seg_len, 0.0))
+                        / self.spacing_m)) + 1
+        u = np.linspace(0.0, 1.0, max(2, m))
+        px = a_xy[:, 0:1] + (b_xy[:, 0:1] - a_xy[:, 0:1]) * u[None, :]
+        py = a_xy[:, 1:2] + (b_xy[:, 1:2] - a_xy[:, 1:2]) * u[None, :]
+        t_lo, t_hi = float(t.min()), float(t.max())
+        sun_lo = self._sun(t_lo)
+        # The sun moves one way over a plan's horizon: equal at both ends means constant.
+        if sun_lo == self._sun(t_hi):
+            return ok & self.grid(t_lo).lookup(px, py).all(axis=1)
+        unique_t, inverse = np.unique(t, return_inverse=True)
+        for u_i, t_u in enumerate(unique_t):
+            sel = inverse == u_i
+            ok[sel] &= self.grid(float(t_u)).lookup(px[sel], py[sel]).all(axis=1)
+        return ok
+
+
+def _grown(geom, margin_m: float):
+    if geom is None or geom.is_empty:
+        return None
+    # Round joins are drawn with chords inside the true circle: grow by the chord's sagitta
+    # more so the grown set still contains every point within margin_m.
+    grown = geom.buffer(margin_m / math.cos(math.pi / (4 * _QUAD_SEGS)), quad_segs=_QUAD_SEGS)
+    shapely.prepare(grown)
+    return grown

@@ -1,0 +1,489 @@
+"""Alg. 1: an RRT that intercepts a moving target (paper section 4.2).
+
+The loop reads like the paper's pseudocode:
+
+    tree = [x(t0)]
+    until some vertex of timestamp k has d(t0 + k delta) <= R and LoS to q(t0 + k delta):
+        s     = sample(D, goal-biased toward the target's predicted positions)
+        x     = nearest(tree, s)
+        x_new = steer(x, s)              # the control within limits that ends closest to s
+        if is_valid(motion x -> x_new):  # buildings taller than z, shadows, area D
+            add x_new (parent x, control, timestamp k + 1)
+
+Choices (documented in docs/planner.md):
+- Goal bias: with probability `goal_bias` the sample is the target's predicted position
+  q(t0 + k delta) at a step k drawn uniformly from the steps at which the target is not yet
+  provably out of reach (|q - p0| <= v k delta + R). Such a sample is then *connected*:
+  from its nearest vertex the tree is extended greedily, one step at a time, toward the
+  target's position at the end of each step, until the target is reached, the motion becomes
+  invalid, or the horizon ends (RRT-Connect's CONNECT, for a moving goal). The valid prefix
+  is kept.
+- Controls: v in {+v_cmd, -v_cmd} (the paper lets the UAV back up; |v| from the speed policy),
+  omega in {-1, -1/2, 0, 1/2, 1} x Omega_max; the one whose end point lies nearest the sample.
+- Motion check: each step's arc is split into `substeps` sub-arcs; each sub-arc lies inside
+  the triangle of its chord and its two end tangents, so the three sides of every triangle are
+  checked (segments) and its three corners are checked against D (convex). A polygon cannot
+  hide inside a triangle a few metres wide, so this is exact for the arc, not an approximation.
+- Termination is tested at vertex times t0 + k delta, as in the paper.
+
+Pure: no clock except the injected `clock` (used only for the deadline and `plan_time_s`),
+randomness only from the passed `np.random.Generator`, so the same rng state gives the same plan.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+
+from autonomy.scenario import PlannerSettings
+from autonomy.trajectory import Trajectory
+from autonomy.vehicle import VehicleModel, VehicleState, move, wrap_angle
+
+# Fractions of Omega_max tried by `steer`; five turn rates are enough for the tree to bend
+# around corners, and keep each expansion a handful of numpy ops.
+TURN_FRACTIONS = (-1.0, -0.5, 0.0, 0.5, 1.0)
+# Sub-arcs per step for the motion check: at 10 m/s and delta = 1 s a side is <= 2.5 m.
+SUBSTEPS = 4
+# Greedy connect length cap, in steps, so one goal sample cannot eat the whole budget.
+CONNECT_STEPS = 80
+# The pursuit is checked and added in chunks so a blocked pursuit stops early.
+CONNECT_CHUNK = 8
+# Steps a pursuit continues inside R, for the camera to see past a wall.
+CONNECT_CLOSE_STEPS = 3
+# Probe length for the start check: a point is valid when a zero-length move from it is.
+_PROBE_M = 1e-6
+
+
+class PlanStatus(enum.Enum):
+    FOUND = "found"
+    NODE_BUDGET = "node_budget"
+    DEADLINE = "deadline"
+    START_INVALID = "start_invalid"
+    NO_TARGET_IN_HORIZON = "no_target_in_horizon"
+
+
+@dataclass(frozen=True)
+class PathPoint:
+    """One vertex of the path; (speed, yaw rate) is the control applied FROM this point for one
+    step (zero at the last point)."""
+
+    t_s: float
+    east_m: float
+    north_m: float
+    heading_rad: float
+    speed_m_s: float
+    yaw_rate_rad_s: float
+
+
+@dataclass(frozen=True)
+class InterceptPlan:
+    status: PlanStatus
+    target_id: int
+    path: tuple[PathPoint, ...]
+    length_m: float
+    intercept_t_s: float | None
+    nodes: int
+    plan_time_s: float
+    reason: str
+    step_s: float = 1.0
+
+    @property
+    def found(self) -> bool:
+        return self.status is PlanStatus.FOUND
+
+    @property
+    def start_t_s(self) -> float:
+        return self.path[0].t_s if self.path else math.nan
+
+    def point_at(self, t_s: float) -> PathPoint | None:
+        """The path point whose step contains t (None outside [start, intercept))."""
+        if not self.path:
+            return None
+        k = int(math.floor((t_s - self.path[0].t_s) / self.step_s + 1e-9))
+        if k < 0 or k >= len(self.path) - 1:
+            return None
+        return self.path[k]
+
+
+class MotionCheck(Protocol):
+    """Validity of straight horizontal segments at altitude z flown around time t:
+    (S, 2) starts, (S, 2) ends, (S,) times -> (S,) bool."""
+
+    def __call__(self, a_xy: np.ndarray, b_xy: np.ndarray, t_s: np.ndarray) -> np.ndarray: ...
+
+
+class WorldMotionCheck:
+    """The default check: inside D, clear of buildings taller than z (with the world's safety
+    radius) and never inside a shadow (the paper's no-margin rule), with the sun of time t."""
+
+    def __init__(self, world) -> None:
+        self.world = world
+        self._sun_by_t: dict[float, object] = {}
+
+    def _sun(self, t_s: float):
+        sun = self._sun_by_t.get(t_s)
+        if sun is None:
+            sun = self.world.sun_state(t_s)
+            self._sun_by_t[t_s] = sun
+        return sun
+
+    def __call__(self, a_xy: np.ndarray, b_xy: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        a_xy = np.asarray(a_xy, dtype=float).reshape(-1, 2)
+        b_xy = np.asarray(b_xy, dtype=float).reshape(-1, 2)
+        t = np.broadcast_to(np.asarray(t_s, dtype=float), (len(a_xy),))
+        ok = self.world.in_area(a_xy) & self.world.in_area(b_xy)
+        idx = np.flatnonzero(ok)
+        if idx.size:
+            ok[idx] = self.world.obstacle_free(a_xy[idx], b_xy[idx])
+        idx = np.flatnonzero(ok)
+        if idx.size:
+            t_lo, t_hi = float(t[idx].min()), float(t[idx].max())
+            sun_lo = self._sun(t_lo)
+            # The sun moves one way over a plan's horizon: equal at both ends means constant.
+            if sun_lo == self._sun(t_hi):
+                if sun_lo.elevation_rad <= 0.0:
+                    ok[idx] = False
+                else:
+                    ok[idx] = self.world.segments_sunlit(a_xy[idx], b_xy[idx], t_lo)
+                return ok
+            unique_t, inverse = np.unique(t[idx], return_inverse=True)
+            suns = [self._sun(float(u)) for u in unique_t]
+            groups: dict[object, list[int]] = {}
+            for u, sun in enumerate(suns):
+                groups.setdefault(sun, []).append(u)
+            for sun, members in groups.items():
+                sel = idx[np.isin(inverse, members)]
+                rep_t = float(unique_t[members[0]])
+                if sun.elevation_rad <= 0.0:
+                    ok[sel] = False
+                else:
+                    ok[sel] = self.world.segments_sunlit(a_xy[sel], b_xy[sel], rep_t)
+        return ok
+
+
+def cruise_speed_m_s(model: VehicleModel, settings: PlannerSettings) -> float:
+    """|v| the planner flies at: v_opt of eq. 4 (the paper's energy rule) or V_max."""
+    if settings.speed_policy == "v_max":
+        return model.max_speed_m_s
+    if settings.speed_policy != "v_opt":
+        raise ValueError(f"unknown speed policy {settings.speed_policy!r}")
+    v_opt, _ = model.power.optimal()
+    return min(v_opt, model.max_speed_m_s)
+
+
+# --- geometry of one step ---------------------------------------------------------------------
+def move_many(x: np.ndarray, y: np.ndarray, th: np.ndarray, v: np.ndarray, w: np.ndarray,
+              dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`autonomy.vehicle.move` over arrays (same formula, same straight-line branch)."""
+    dth = w * dt_s
+    straight = np.abs(dth) < 1e-9
+    safe_w = np.where(straight, 1.0, w)
+    radius = v / safe_w
+    nth = th + dth
+    mid = th + 0.5 * dth
+    dist = v * dt_s
+    xs = np.where(straight, x + dist * np.cos(mid), x + radius * (np.sin(nth) - np.sin(th)))
+    ys = np.where(straight, y + dist * np.sin(mid), y - radius * (np.cos(nth) - np.cos(th)))
+    return xs, ys, nth
+
+
+def motion_triangles(x: np.ndarray, y: np.ndarray, th: np.ndarray, v: np.ndarray,
+                     w: np.ndarray, dt_s: float, substeps: int = SUBSTEPS
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For M motions: the sides (M, 3*substeps, 2) starts and ends of the triangles that contain
+    each sub-arc, and their corners (M, 2*substeps+1, 2).
+
+    A sub-arc from P (heading th) turning by dth lies in the triangle P, T, P' where T is where
+    the tangents at both ends meet, at signed distance v * tan(w h / 2) / w from P along th."""
+    h = dt_s / substeps
+    px, py, pth = [x], [y], [th]
+    for _ in range(substeps):
+        nx, ny, nth = move_many(px[-1], py[-1], pth[-1], v, w, h)
+        px.append(nx)
+        py.append(ny)
+        pth.append(nth)
+    P = np.stack([np.stack(px, -1), np.stack(py, -1)], -1)            # (M, n+1, 2)
+    heading = np.stack(pth[:-1], -1)                                  # (M, n)
+    half = 0.5 * w * h
+    small = np.abs(half) < 1e-9
+    tdist = np.where(small, 0.5 * v * h, v * np.tan(half) / np.where(small, 1.0, w))
+    T = P[:, :-1, :] + tdist[:, None, None] * np.stack([np.cos(heading), np.sin(heading)], -1)
+    starts = np.concatenate([P[:, :-1], T, P[:, :-1]], axis=1)
+    ends = np.concatenate([T, P[:, 1:], P[:, 1:]], axis=1)
+    corners = np.concatenate([P, T], axis=1)
+    return starts, ends, corners
+
+
+# --- the tree -----------------------------------------------------------------------------
+class _Tree:
+    """Vertices as flat arrays: state (x, y, theta), control (v, omega) from the parent,
+    parent index, timestamp k."""
+
+    def __init__(self, capacity: int, x0: float, y0: float, th0: float) -> None:
+        self.x = np.empty(capacity)
+        self.y = np.empty(capacity)
+        self.th = np.empty(capacity)
+        self.v = np.zeros(capacity)
+        self.w = np.zeros(capacity)
+        self.parent = np.full(capacity, -1, dtype=np.int64)
+        self.k = np.zeros(capacity, dtype=np.int64)
+        self.connected = np.zeros(capacity, dtype=bool)
+        self.x[0], self.y[0], self.th[0] = x0, y0, th0
+        self.n = 1
+
+    @property
+    def full(self) -> bool:
+        return self.n >= len(self.x)
+
+    def add(self, x: float, y: float, th: float, v: float, w: float, parent: int) -> int:
+        i = self.n
+        self.x[i], self.y[i], self.th[i] = x, y, th
+        self.v[i], self.w[i] = v, w
+        self.parent[i] = parent
+        self.k[i] = self.k[parent] + 1
+        self.n += 1
+        return i
+
+    def branch(self, leaf: int) -> list[int]:
+        out = [leaf]
+        while self.parent[out[-1]] >= 0:
+            out.append(int(self.parent[out[-1]]))
+        return out[::-1]
+
+
+# --- the verbs of Alg. 1 ----------------------------------------------------------------------
+def sample(rng: np.random.Generator, area, goal_xy: np.ndarray, goal_bias: float,
+           count: int) -> tuple[np.ndarray, np.ndarray]:
+    """`count` points in D; each is, with probability goal_bias, one of the target's predicted
+    positions `goal_xy` instead. Returns (count, 2) points and a (count,) goal mask."""
+    u = rng.random(count)
+    pts = np.column_stack([rng.uniform(area.east_min_m, area.east_max_m, count),
+                           rng.uniform(area.north_min_m, area.north_max_m, count)])
+    goal = u < goal_bias
+    if goal.any():
+        pts[goal] = goal_xy[rng.integers(0, len(goal_xy), int(goal.sum()))]
+    return pts, goal
+
+
+def nearest(tree: _Tree, points: np.ndarray, max_k: int) -> np.ndarray:
+    """Index of the vertex nearest (horizontally) to each point, among vertices that can still
+    grow (timestamp below the horizon)."""
+    n = tree.n
+    dx = points[:, 0:1] - tree.x[None, :n]
+    dy = points[:, 1:2] - tree.y[None, :n]
+    d2 = dx * dx + dy * dy
+    d2[:, tree.k[:n] >= max_k] = np.inf
+    return np.argmin(d2, axis=1)
+
+
+def steer(x: np.ndarray, y: np.ndarray, th: np.ndarray, toward: np.ndarray,
+          speeds: np.ndarray, rates: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """For M states, the control (v, omega) from the discrete set whose end point after dt is
+    nearest to `toward` (M, 2)."""
+    ex, ey, _ = move_many(x[:, None], y[:, None], th[:, None], speeds[None, :], rates[None, :],
+                          dt_s)
+    d2 = (ex - toward[:, 0:1]) ** 2 + (ey - toward[:, 1:2]) ** 2
+    best = np.argmin(d2, axis=1)
+    return speeds[best], rates[best]
+
+
+def is_valid(check: MotionCheck, x: np.ndarray, y: np.ndarray, th: np.ndarray, v: np.ndarray,
+             w: np.ndarray, t_s: np.ndarray, dt_s: float) -> np.ndarray:
+    """For M motions starting at times t_s: does the whole arc stay valid?"""
+    starts, ends, _ = motion_triangles(x, y, th, v, w, dt_s)
+    m, s = starts.shape[:2]
+    h = dt_s / SUBSTEPS
+    sub_t = t_s[:, None] + h * (np.arange(s) % SUBSTEPS)[None, :]
+    ok_seg = check(starts.reshape(-1, 2), ends.reshape(-1, 2), sub_t.reshape(-1))
+    # Every triangle corner is an end of some side, so a check that keeps segment ends in D
+    # keeps the whole arc in D (D is convex).
+    return ok_seg.reshape(m, s).all(axis=1)
+
+
+def reached(world, target: Trajectory, radius_m: float, t0_s: float, dt_s: float,
+            x: np.ndarray, y: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Termination test of Alg. 1 for vertices (x, y, k): d(t0 + k delta) <= R and camera LoS."""
+    q = target.positions(t0_s + k * dt_s)
+    close = np.hypot(x - q[:, 0], y - q[:, 1]) <= radius_m
+    out = np.zeros(len(x), dtype=bool)
+    idx = np.flatnonzero(close)
+    if idx.size:
+        out[idx] = world.camera_los(np.column_stack([x[idx], y[idx]]), q[idx])
+    return out
+
+
+# --- Alg. 1 ----------------------------------------------------------------------------------
+def plan_intercept(start: VehicleState, target: Trajectory, world, model: VehicleModel,
+                   radius_m: float, settings: PlannerSettings, rng: np.random.Generator, *,
+                   is_valid: MotionCheck | None = None,
+                   clock: Callable[[], float] = time.perf_counter,
+                   speed_m_s: float | None = None, batch_size: int = 16) -> InterceptPlan:
+    """Plan a path from `start` (pose and time) that brings the target under surveillance.
+
+    `is_valid` replaces the default `WorldMotionCheck(world)` (e.g. to add other UAVs' paths);
+    `clock` is read only for the deadline and the reported plan time."""
+    began = clock()
+    check = is_valid if is_valid is not None else WorldMotionCheck(world)
+    dt = float(settings.step_s)
+    t0 = float(start.t_s)
+    max_k = max(1, int(math.floor(settings.horizon_s / dt + 1e-9)))
+    v_cmd = float(speed_m_s) if speed_m_s is not None else cruise_speed_m_s(model, settings)
+    v_cmd = min(abs(v_cmd), model.max_speed_m_s)
+    w_max = model.max_yaw_rate_rad_s
+    speeds = np.repeat([v_cmd, -v_cmd], len(TURN_FRACTIONS))
+    rates = np.tile(np.array(TURN_FRACTIONS) * w_max, 2)
+
+    def result(status: PlanStatus, reason: str, path=(), length=0.0, t_hit=None,
+               nodes=1) -> InterceptPlan:
+        return InterceptPlan(status, target.target_id, tuple(path), float(length), t_hit, nodes,
+                             clock() - began, reason, dt)
+
+    x0, y0, th0 = float(start.east_m), float(start.north_m), float(start.heading_rad)
+    p0 = np.array([[x0, y0]])
+    if not bool(check(p0, p0 + _PROBE_M, np.array([t0]))[0]):
+        return result(PlanStatus.START_INVALID,
+                      "start is outside D, inside a building's safety zone or in shadow")
+    tree = _Tree(max(2, int(settings.max_nodes)), x0, y0, th0)
+    if reached(world, target, radius_m, t0, dt, np.array([x0]), np.array([y0]),
+               np.array([0]))[0]:
+        return _found(tree, 0, t0, dt, target, began, clock)
+
+    # Steps at which the target is not provably out of reach: the goal samples.
+    ks = np.arange(max_k + 1)
+    q_all = target.positions(t0 + ks * dt)
+    reachable = np.hypot(q_all[:, 0] - x0, q_all[:, 1] - y0) <= v_cmd * ks * dt + radius_m
+    if not reachable.any():
+        return result(PlanStatus.NO_TARGET_IN_HORIZON,
+                      f"the target stays farther than v*t + R within the {settings.horizon_s:g} s"
+                      " horizon")
+    goal_xy = q_all[reachable]
+
+    while True:
+        if tree.full:
+            return result(PlanStatus.NODE_BUDGET,
+                          f"no intercept within {settings.max_nodes} nodes", nodes=tree.n)
+        if clock() - began > settings.deadline_s:
+            return result(PlanStatus.DEADLINE,
+                          f"no intercept within the {settings.deadline_s:g} s deadline",
+                          nodes=tree.n)
+        points, goal = sample(rng, world.area, goal_xy, settings.goal_bias, batch_size)
+        growable = tree.k[:tree.n] < max_k
+        if not growable.any():
+            return result(PlanStatus.NO_TARGET_IN_HORIZON,
+                          "every branch reached the horizon without an intercept", nodes=tree.n)
+        parents = nearest(tree, points, max_k)
+        # A goal sample whose nearest vertex was already pursued from is an ordinary sample.
+        pursue = goal & ~tree.connected[parents]
+        hit = _extend(tree, parents[~pursue], points[~pursue], speeds, rates, dt, t0, check,
+                      world, target, radius_m)
+        if hit is None:
+            for parent in np.unique(parents[pursue]):
+                hit = _connect(tree, int(parent), speeds, rates, dt, t0, max_k, check, world,
+                               target, radius_m)
+                if hit is not None or tree.full:
+                    break
+        if hit is not None:
+            return _found(tree, hit, t0, dt, target, began, clock)
+
+
+def _extend(tree: _Tree, parents: np.ndarray, points: np.ndarray, speeds: np.ndarray,
+            rates: np.ndarray, dt: float, t0: float, check: MotionCheck, world,
+            target: Trajectory, radius_m: float) -> int | None:
+    """One RRT step for each (parent, sample): steer, check, add. Returns a reached vertex."""
+    if len(parents) == 0:
+        return None
+    px, py, pth = tree.x[parents], tree.y[parents], tree.th[parents]
+    v, w = steer(px, py, pth, points, speeds, rates, dt)
+    ok = is_valid(check, px, py, pth, v, w, t0 + tree.k[parents] * dt, dt)
+    added = []
+    for i in np.flatnonzero(ok):
+        if tree.full:
+            break
+        nx, ny, nth = move(float(px[i]), float(py[i]), float(pth[i]), float(v[i]),
+                           float(w[i]), dt)
+        added.append(tree.add(nx, ny, wrap_angle(nth), float(v[i]), float(w[i]),
+                              int(parents[i])))
+    return _first_reached(tree, added, t0, dt, world, target, radius_m)
+
+
+def _connect(tree: _Tree, parent: int, speeds: np.ndarray, rates: np.ndarray, dt: float,
+             t0: float, max_k: int, check: MotionCheck, world, target: Trajectory,
+             radius_m: float) -> int | None:
+    """Greedy pursuit from `parent` toward the target's position at the end of each step, in
+    chunks; the valid prefix joins the tree. The pursuit from a vertex is deterministic, so the
+    tree marks every vertex it started from or passed through as connected."""
+    x, y, th = float(tree.x[parent]), float(tree.y[parent]), float(tree.th[parent])
+    k = int(tree.k[parent])
+    tree.connected[parent] = True
+    budget = min(CONNECT_STEPS, max_k - k)
+    prev = parent
+    close_for = 0
+    while budget > 0 and not tree.full:
+        n = min(CONNECT_CHUNK, budget, len(tree.x) - tree.n)
+        q = target.positions(t0 + (k + 1 + np.arange(n)) * dt)
+        rx, ry, rth, rv, rw, ends = [], [], [], [], [], []
+        for j in range(n):
+            best = None
+            for sv, sw in zip(speeds, rates):
+                nx, ny, nth = move(x, y, th, float(sv), float(sw), dt)
+                d2 = (nx - q[j, 0]) ** 2 + (ny - q[j, 1]) ** 2
+                if best is None or d2 < best[0]:
+                    best = (d2, nx, ny, nth, float(sv), float(sw))
+            rx.append(x), ry.append(y), rth.append(th), rv.append(best[4]), rw.append(best[5])
+            x, y, th = best[1], best[2], wrap_angle(best[3])
+            ends.append((x, y, th))
+            # A few steps inside R give the camera a chance to see past a wall.
+            if best[0] <= radius_m * radius_m:
+                close_for += 1
+                if close_for >= CONNECT_CLOSE_STEPS:
+                    break
+        m = len(rx)
+        ok = is_valid(check, np.array(rx), np.array(ry), np.array(rth), np.array(rv),
+                      np.array(rw), t0 + (k + np.arange(m)) * dt, dt)
+        bad = np.flatnonzero(~ok)
+        keep = m if bad.size == 0 else int(bad[0])
+        added = []
+        for j in range(keep):
+            prev = tree.add(*ends[j], rv[j], rw[j], prev)
+            tree.connected[prev] = True
+            added.append(prev)
+        hit = _first_reached(tree, added, t0, dt, world, target, radius_m)
+        if hit is not None or keep < m or close_for >= CONNECT_CLOSE_STEPS:
+            return hit
+        k += m
+        budget -= m
+    return None
+
+
+def _first_reached(tree: _Tree, added: list[int], t0: float, dt: float, world,
+                   target: Trajectory, radius_m: float) -> int | None:
+    if not added:
+        return None
+    idx = np.array(added)
+    hits = reached(world, target, radius_m, t0, dt, tree.x[idx], tree.y[idx], tree.k[idx])
+    if not hits.any():
+        return None
+    cand = idx[hits]
+    return int(cand[np.argmin(tree.k[cand])])
+
+
+def _found(tree: _Tree, leaf: int, t0: float, dt: float, target: Trajectory, began: float,
+           clock: Callable[[], float]) -> InterceptPlan:
+    branch = tree.branch(leaf)
+    points = []
+    for j, i in enumerate(branch):
+        nxt = branch[j + 1] if j + 1 < len(branch) else None
+        v = float(tree.v[nxt]) if nxt is not None else 0.0
+        w = float(tree.w[nxt]) if nxt is not None else 0.0
+        points.append(PathPoint(t0 + int(tree.k[i]) * dt, float(tree.x[i]), float(tree.y[i]),
+                                float(tree.th[i]), v, w))
+    length = sum(abs(p.speed_m_s) * dt for p in points)
+    k_hit = int(tree.k[leaf])
+    return InterceptPlan(PlanStatus.FOUND, target.target_id, tuple(points), length,
+                         t0 + k_hit * dt, tree.n, clock() - began,
+                         f"intercept after {k_hit} steps", dt)
