@@ -367,3 +367,11 @@ def report_dict(result: MissionResult, *, scenario_file: str | None = None) -> d
             "plan_time_max_s": max(p.plan_times_s) if p.plan_times_s else None,
         },
     }
+
+
+def navigator_pilot(scenario: Scenario, world: World, trajectories: tuple[Trajectory, ...],
+                    index: int, rng: np.random.Generator) -> Pilot:
+    """The paper's per-UAV decision logic (`autonomy.navigator.Navigator`) as a pilot."""
+    from autonomy.navigator import Navigator  # noqa: F401  (adapter below, once it lands)
+
+    raise NotImplementedError("navigator adapter")
