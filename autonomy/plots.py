@@ -21,7 +21,8 @@ import numpy as np  # noqa: E402
 import shapely  # noqa: E402
 from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
-from matplotlib.patches import Circle, PathPatch  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Circle, Patch, PathPatch  # noqa: E402
 from matplotlib.path import Path as MplPath  # noqa: E402
 
 from autonomy.rundir import (REPORT_FILE, VISITS_FILE, read_csv, read_visits,  # noqa: E402
@@ -31,8 +32,9 @@ from autonomy.world import World  # noqa: E402
 
 PANEL_S = 100.0                    # the paper's figures show 100 s per panel
 _UAV_COLOURS = ("#1f4fd1", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#17becf")
-_TARGET_COLOURS = ("#e377c2", "#8c564b", "#bcbd22", "#17becf", "#7f7f7f", "#ff9896",
-                   "#98df8a", "#c5b0d5")
+# Targets: hues away from the buildings' yellow-brown scale.
+_TARGET_COLOURS = ("#e7298a", "#00a6c8", "#66a61e", "#7570b3", "#333333", "#1b9e77",
+                   "#a6761d", "#e6ab02")
 _DPI = 110
 
 
@@ -149,13 +151,28 @@ def plot_panels(run_dir: Path, scenario: Scenario, world: World,
             ax.annotate("", xy=(x + 25 * math.cos(h), y + 25 * math.sin(h)), xytext=(x, y),
                         arrowprops=dict(arrowstyle="-|>", color=colour, lw=1.5), zorder=6)
         ax.set_title(f"{t0:.0f}-{t1:.0f} s", fontsize=10)
-    axes[0][0].legend(loc="upper left", fontsize=7, framealpha=0.85)
+    handles = [Line2D([], [], color=_UAV_COLOURS[n % len(_UAV_COLOURS)], lw=1.8,
+                      label=f"UAV {u.id}") for n, u in enumerate(scenario.uavs)]
+    handles += [Line2D([], [], color=_TARGET_COLOURS[n % len(_TARGET_COLOURS)], lw=1.4, ls="--",
+                       marker="s", ms=5, label=f"target T{t.id}")
+                for n, t in enumerate(scenario.targets)]
+    handles += [Line2D([], [], ls="", marker="*", ms=10, color="#bbbbbb", mec="black",
+                       label="visit start (colour: UAV)"),
+                Patch(facecolor="#5b6b8a", alpha=0.28, label="shadow at flight altitude"),
+                Patch(facecolor="white", edgecolor="black", hatch="//",
+                      label=f"taller than z = {scenario.altitude_m:g} m")]
+    spare = [axes[p // cols][p % cols] for p in range(n_panels, rows * cols)]
+    if spare:
+        spare[0].set_visible(True)
+        spare[0].axis("off")
+        spare[0].legend(handles=handles, loc="center", fontsize=9, frameon=False)
+    else:
+        fig.legend(handles=handles, loc="outside lower center", ncol=min(6, len(handles)),
+                   fontsize=8, frameon=False)
     sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(sm, ax=axes, shrink=0.6, label="building height (m); hatched: taller than "
-                 f"flight altitude {scenario.altitude_m:g} m (no-fly)")
-    fig.suptitle(f"{scenario.name}: UAV tracks (solid), targets (dashed, square = position at "
-                 "panel end), visit starts (stars, coloured by UAV), shadows at flight altitude (grey-blue)",
-                 fontsize=10)
+    fig.colorbar(sm, ax=axes, shrink=0.5, label="building height (m)")
+    fig.suptitle(f"{scenario.name}: UAV tracks (dot: start of panel, arrow: end, dotted: camera "
+                 "footprint R) and targets (square: position at panel end)", fontsize=10)
     out = Path(out) if out else run_dir / "plots" / "panels.png"
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=_DPI)
