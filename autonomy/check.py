@@ -8,9 +8,6 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
-import shapely
-from shapely.geometry import box
-
 from autonomy.energy import mission_margin_j
 from autonomy.scenario import Scenario, UavSpec
 from autonomy.sun import sun_at
@@ -105,21 +102,10 @@ def uav_energy(uav: UavSpec, scenario: Scenario) -> UavEnergy:
                      margin > 0.0)
 
 
-def shadow_fraction(world: World, t_s: float) -> float:
-    """Share of D in shadow at altitude z."""
-    own = getattr(world, "shadow_fraction", None)
-    if callable(own):
-        return float(own(t_s))
-    a = world.area
-    d = box(a.east_min_m, a.north_min_m, a.east_max_m, a.north_max_m)
-    shadows = world.shadows(t_s)
-    return float(shapely.intersection(shadows, d).area / d.area)
-
-
 def check_scenario(scenario: Scenario) -> CheckReport:
     world = World.from_scenario(scenario)
     sun0 = sun_at(scenario.sun, scenario.origin, 0.0)
-    fractions = [shadow_fraction(world, start) for start, _ in sun_sample_times(scenario)]
+    fractions = [world.shadow_fraction(start) for start, _ in sun_sample_times(scenario)]
     z = scenario.altitude_m
     return CheckReport(
         scenario=scenario.name,
