@@ -1,0 +1,412 @@
+"""The per-UAV navigator of Alg. 2 and 3: choose the NN, follow its Alg. 1 path, replan.
+
+Both harnesses drive it the same way, once per control tick:
+
+    nav = Navigator(uav_id, world, model, radius_m, settings, rng)
+    out = nav.update(t_s, own_state, FleetView(peers, last_visit_s), targets)
+    command = out.command           # hold until the next update
+
+The navigator is pure: everything it uses comes in through the arguments (time, own state,
+fleet snapshot, target observations with their predicted trajectories, an
+`np.random.Generator`); the only clock it reads is the injected one, and only to measure plan
+times and enforce the planner's deadline. Its state is a frozen `NavigatorState` replaced on
+every update (`nav.state`), so a run can be inspected or replayed.
+
+Behaviour (docs/planner.md has the full rules):
+- decide: partition (eq. 17), candidates (own partition minus others' claims, else every
+  unclaimed target), one Alg. 1 plan per candidate, choose by the policy (`autonomy.choice`);
+- pursue: the planned control for the current step; keep the NN until it is surveyed (its
+  shared last-visit time is at or after the decision), other targets seen en route do not
+  switch the NN;
+- replan the same NN when the path ends without a visit, when the target is off its predicted
+  track by more than `track_tolerance_m`, when the UAV is off its path by more than
+  `deviation_tolerance_m`, or when the rest of the path fails the motion check (re-run every
+  `revalidate_period_s`, e.g. after the sun moved);
+- d_safe: within d_safe of a UAV with a smaller id, fly the step that keeps farthest from it
+  (among valid controls), then, once at least d_safe apart, replan the NN;
+- no plan found: fly a safe step (loiter turn in sun if valid, else any valid control, else
+  hover; out of shadow first if the UAV is in shadow) and retry after `retry_period_s`.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from autonomy.choice import candidates, choose, partition, uncertainty
+from autonomy.plan_grid import GridMotionCheck
+from autonomy.rrt import (TURN_FRACTIONS, InterceptPlan, MotionCheck, cruise_speed_m_s,
+                          is_valid, move_many, plan_intercept)
+from autonomy.scenario import PlannerSettings
+from autonomy.trajectory import Trajectory
+from autonomy.vehicle import UnicycleCommand, VehicleModel, VehicleState, move
+
+
+@dataclass(frozen=True)
+class PeerView:
+    """Another UAV as this one knows it (shared over the fleet bus)."""
+
+    uav_id: int
+    east_m: float
+    north_m: float
+    heading_rad: float = 0.0
+    speed_m_s: float = 0.0
+    claim: int | None = None        # target id it pursues
+
+
+@dataclass(frozen=True)
+class FleetView:
+    """Snapshot of the rest of the fleet: the other UAVs, and the shared last visit time per
+    target id (absent: never visited)."""
+
+    peers: tuple[PeerView, ...] = ()
+    last_visit_s: Mapping[int, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TargetView:
+    """A target's observed position now and its predicted trajectory."""
+
+    target_id: int
+    east_m: float
+    north_m: float
+    trajectory: Trajectory
+
+
+@dataclass(frozen=True)
+class NavigatorConfig:
+    track_tolerance_m: float = 25.0      # target this far off its predicted track: replan
+    deviation_tolerance_m: float = 15.0  # UAV this far off its planned path: replan
+    revalidate_period_s: float = 5.0     # re-run the motion check on the rest of the path
+    retry_period_s: float = 1.0          # after a decision found no plan
+
+
+class Mode(enum.Enum):
+    DECIDE = "decide"        # no NN yet (start, or the NN was surveyed)
+    PURSUE = "pursue"        # following the plan to the NN
+    AVOID = "avoid"          # giving way to a smaller-id UAV within d_safe
+    FALLBACK = "fallback"    # no plan found: safe flight, retry later
+
+
+class EventKind(enum.Enum):
+    CHOSE = "chose"                  # a new NN and its plan
+    REPLANNED = "replanned"          # a new plan to the same NN
+    SURVEYED = "surveyed"            # the NN was surveyed
+    PLAN_FAILED = "plan_failed"      # no candidate had a plan: safe flight
+    AVOID_STARTED = "avoid_started"
+    AVOID_ENDED = "avoid_ended"
+
+
+@dataclass(frozen=True)
+class NavEvent:
+    t_s: float
+    kind: EventKind
+    target_id: int | None = None
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class NavigatorStats:
+    plans: int = 0                              # Alg. 1 calls
+    found: int = 0
+    failures: int = 0                           # Alg. 1 calls without an intercept
+    failed_decisions: int = 0                   # decisions where no candidate had a plan
+    nodes: int = 0                              # tree vertices over all plans
+    plan_times_s: tuple[float, ...] = ()        # per Alg. 1 call
+    decision_times_s: tuple[float, ...] = ()    # per decision: all candidates' plans
+
+    def p(self, q: float, decisions: bool = False) -> float | None:
+        values = self.decision_times_s if decisions else self.plan_times_s
+        return float(np.percentile(values, q)) if values else None
+
+
+@dataclass(frozen=True)
+class NavigatorState:
+    mode: Mode = Mode.DECIDE
+    nn: int | None = None
+    chosen_at_s: float = -math.inf
+    plan: InterceptPlan | None = None
+    plan_track: Trajectory | None = None    # the prediction the plan was made against
+    checked_at_s: float = -math.inf
+    retry_at_s: float = -math.inf
+    avoiding: tuple[int, ...] = ()
+    stats: NavigatorStats = NavigatorStats()
+
+
+@dataclass(frozen=True)
+class NavigatorOutput:
+    command: UnicycleCommand
+    events: tuple[NavEvent, ...]
+    mode: Mode
+    nn: int | None
+
+
+class Navigator:
+    def __init__(self, uav_id: int, world, model: VehicleModel, radius_m: float,
+                 settings: PlannerSettings, rng: np.random.Generator, *,
+                 config: NavigatorConfig = NavigatorConfig(),
+                 motion_check: MotionCheck | None = None,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        self.uav_id = uav_id
+        self.world = world
+        self.model = model
+        self.radius_m = float(radius_m)
+        self.settings = settings
+        self.rng = rng
+        self.config = config
+        self.check = motion_check if motion_check is not None else GridMotionCheck(world)
+        self.clock = clock
+        self.speed_m_s = cruise_speed_m_s(model, settings)
+        self.state = NavigatorState()
+
+    # --- public ---------------------------------------------------------------------------
+    @property
+    def claim(self) -> int | None:
+        return self.state.nn if self.state.mode in (Mode.PURSUE, Mode.AVOID) else None
+
+    @property
+    def stats(self) -> NavigatorStats:
+        return self.state.stats
+
+    def update(self, t_s: float, own: VehicleState, fleet: FleetView,
+               targets: Sequence[TargetView]) -> NavigatorOutput:
+        events: list[NavEvent] = []
+        st = self.state
+        by_id = {t.target_id: t for t in targets}
+
+        # d_safe (end of section 4.4): the larger id gives way.
+        close = tuple(p.uav_id for p in fleet.peers if p.uav_id < self.uav_id
+                      and math.hypot(p.east_m - own.east_m, p.north_m - own.north_m)
+                      < self.settings.d_safe_m)
+        if close:
+            if st.mode is not Mode.AVOID:
+                events.append(NavEvent(t_s, EventKind.AVOID_STARTED, st.nn,
+                                       f"within d_safe of UAV {close[0]}"))
+                st = replace(st, mode=Mode.AVOID, avoiding=close)
+            self.state = st
+            return self._out(self._avoid_command(own, fleet, close), events)
+        if st.mode is Mode.AVOID:
+            events.append(NavEvent(t_s, EventKind.AVOID_ENDED, st.nn, "d_safe apart again"))
+            st = replace(st, mode=Mode.PURSUE if st.nn is not None else Mode.DECIDE,
+                         avoiding=(), plan=None)
+
+        if st.mode is Mode.PURSUE and st.nn is not None:
+            st, why = self._pursuit_status(st, t_s, own, fleet, by_id, events)
+            if why == "surveyed":
+                st = replace(st, mode=Mode.DECIDE, nn=None, plan=None, plan_track=None)
+            elif why:
+                st = self._replan(st, t_s, own, by_id, why, events)
+        if st.mode is Mode.FALLBACK and t_s >= st.retry_at_s:
+            st = replace(st, mode=Mode.DECIDE)
+        if st.mode is Mode.DECIDE:
+            st = self._decide(st, t_s, own, fleet, targets, events)
+
+        self.state = st
+        if st.mode is Mode.PURSUE and st.plan is not None:
+            point = st.plan.point_at(own.t_s)
+            if point is not None:
+                return self._out(UnicycleCommand(point.speed_m_s, point.yaw_rate_rad_s), events)
+        return self._out(self._safe_command(own), events)
+
+    # --- Alg. 2/3 decision ----------------------------------------------------------------
+    def _decide(self, st: NavigatorState, t_s: float, own: VehicleState, fleet: FleetView,
+                targets: Sequence[TargetView], events: list[NavEvent]) -> NavigatorState:
+        uav_xy = {self.uav_id: (own.east_m, own.north_m)}
+        uav_xy.update({p.uav_id: (p.east_m, p.north_m) for p in fleet.peers})
+        target_xy = {t.target_id: (t.east_m, t.north_m) for t in targets}
+        claims = {p.uav_id: p.claim for p in fleet.peers}
+        # A target under surveillance right now is being visited: not a candidate.
+        busy = {tid for tid, seen in fleet.last_visit_s.items() if seen >= t_s}
+        open_targets = {tid: xy for tid, xy in target_xy.items() if tid not in busy}
+        cands = candidates(self.uav_id, partition(uav_xy, open_targets), claims,
+                           sorted(open_targets))
+        by_id = {t.target_id: t for t in targets}
+        began = self.clock()
+        plans = []
+        stats = st.stats
+        for tid in cands:
+            plan = self._plan(own, by_id[tid].trajectory)
+            stats = _count(stats, plan)
+            plans.append(plan)
+        stats = replace(stats, decision_times_s=stats.decision_times_s + (self.clock() - began,))
+        gammas = {tid: uncertainty(t_s, fleet.last_visit_s.get(tid), self.settings)
+                  for tid in cands}
+        best = choose(plans, gammas, self.settings.policy, self.rng)
+        if best is None:
+            events.append(NavEvent(t_s, EventKind.PLAN_FAILED, None,
+                                   "; ".join(f"{p.target_id}: {p.reason}" for p in plans)
+                                   or "no target to pursue"))
+            return replace(st, mode=Mode.FALLBACK, nn=None, plan=None, plan_track=None,
+                           retry_at_s=t_s + self.config.retry_period_s,
+                           stats=replace(stats, failed_decisions=stats.failed_decisions + 1))
+        events.append(NavEvent(t_s, EventKind.CHOSE, best.target_id,
+                               f"L={best.plan.length_m:.0f} m gamma={best.gamma:.1f} "
+                               f"score={best.score:.4g}"))
+        return replace(st, mode=Mode.PURSUE, nn=best.target_id, chosen_at_s=t_s,
+                       plan=best.plan, plan_track=by_id[best.target_id].trajectory,
+                       checked_at_s=t_s, stats=stats)
+
+    def _plan(self, own: VehicleState, trajectory: Trajectory) -> InterceptPlan:
+        return plan_intercept(own, trajectory, self.world, self.model, self.radius_m,
+                              self.settings, self.rng, is_valid=self.check, clock=self.clock,
+                              speed_m_s=self.speed_m_s)
+
+    def _replan(self, st: NavigatorState, t_s: float, own: VehicleState,
+                by_id: Mapping[int, TargetView], why: str,
+                events: list[NavEvent]) -> NavigatorState:
+        target = by_id.get(st.nn)
+        if target is None:
+            return replace(st, mode=Mode.DECIDE, nn=None, plan=None)
+        began = self.clock()
+        plan = self._plan(own, target.trajectory)
+        stats = _count(st.stats, plan)
+        stats = replace(stats, decision_times_s=stats.decision_times_s + (self.clock() - began,))
+        if not plan.found:
+            # The NN is out of reach from here: choose afresh (possibly the same one later).
+            return replace(st, mode=Mode.DECIDE, nn=None, plan=None, stats=stats)
+        events.append(NavEvent(t_s, EventKind.REPLANNED, st.nn, why))
+        return replace(st, plan=plan, plan_track=target.trajectory, checked_at_s=t_s,
+                       stats=stats)
+
+    def _pursuit_status(self, st: NavigatorState, t_s: float, own: VehicleState,
+                        fleet: FleetView, by_id: Mapping[int, TargetView],
+                        events: list[NavEvent]) -> tuple[NavigatorState, str]:
+        """(state, reason): "surveyed", a replan reason, or "" to keep going."""
+        seen = fleet.last_visit_s.get(st.nn)
+        if seen is not None and seen >= st.chosen_at_s:
+            events.append(NavEvent(t_s, EventKind.SURVEYED, st.nn, f"last visit {seen:g} s"))
+            return st, "surveyed"
+        target = by_id.get(st.nn)
+        if target is None:
+            return st, "surveyed"
+        for p in fleet.peers:
+            if p.claim == st.nn and p.uav_id < self.uav_id:
+                # Claims are exclusive: the smaller id keeps a contested target.
+                events.append(NavEvent(t_s, EventKind.SURVEYED, st.nn,
+                                       f"claimed by UAV {p.uav_id}"))
+                return st, "surveyed"
+        if st.plan is None:
+            return st, "resume"
+        point = st.plan.point_at(own.t_s)
+        if point is None:
+            return st, "path ended without a visit"
+        if st.plan_track is not None:
+            qx, qy = st.plan_track.position(t_s)
+            if math.hypot(target.east_m - qx, target.north_m - qy) > self.config.track_tolerance_m:
+                return st, "target left its predicted track"
+        ex, ey = _expected_position(point, own.t_s)
+        if math.hypot(own.east_m - ex, own.north_m - ey) > self.config.deviation_tolerance_m:
+            return st, "UAV off its planned path"
+        if t_s - st.checked_at_s >= self.config.revalidate_period_s:
+            st = replace(st, checked_at_s=t_s)
+            if not self._rest_valid(st.plan, own.t_s):
+                return st, "rest of the path no longer valid"
+        return st, ""
+
+    def _rest_valid(self, plan: InterceptPlan, t_s: float) -> bool:
+        rest = [p for p in plan.path[:-1] if p.t_s + plan.step_s > t_s]
+        if not rest:
+            return True
+        a = np.array([[p.east_m, p.north_m, p.heading_rad, p.speed_m_s, p.yaw_rate_rad_s,
+                       p.t_s] for p in rest])
+        ok = is_valid(self.check, a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5],
+                      plan.step_s)
+        return bool(ok.all())
+
+    # --- safe flight ----------------------------------------------------------------------
+    def _controls(self) -> tuple[np.ndarray, np.ndarray]:
+        v = self.speed_m_s
+        w = self.model.max_yaw_rate_rad_s
+        speeds = np.concatenate([np.repeat([v, -v], len(TURN_FRACTIONS)), [0.0]])
+        rates = np.concatenate([np.tile(np.array(TURN_FRACTIONS) * w, 2), [0.0]])
+        return speeds, rates
+
+    def _valid_controls(self, own: VehicleState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        speeds, rates = self._controls()
+        n = len(speeds)
+        dt = self.settings.step_s
+        ok = is_valid(self.check, np.full(n, own.east_m), np.full(n, own.north_m),
+                      np.full(n, own.heading_rad), speeds, rates, np.full(n, own.t_s), dt)
+        return speeds, rates, ok
+
+    def _safe_command(self, own: VehicleState) -> UnicycleCommand:
+        """Loiter: a full-rate turn if it stays valid (it stays near, in sun), else the valid
+        control that turns least, else escape toward sunlit open space, else hover."""
+        speeds, rates, ok = self._valid_controls(own)
+        if ok.any():
+            # Prefer the tightest forward turn (a loiter circle), then any valid control.
+            order = sorted(np.flatnonzero(ok),
+                           key=lambda i: (speeds[i] <= 0, -abs(rates[i]), -speeds[i]))
+            i = order[0]
+            return UnicycleCommand(float(speeds[i]), float(rates[i]))
+        return self._escape_command(own)
+
+    def _escape_command(self, own: VehicleState) -> UnicycleCommand:
+        """In shadow or hemmed in: steer toward the nearest point that is open and sunlit."""
+        angles = np.linspace(-math.pi, math.pi, 24, endpoint=False)
+        for r in (10.0, 20.0, 40.0, 80.0, 160.0):
+            px = own.east_m + r * np.cos(angles)
+            py = own.north_m + r * np.sin(angles)
+            pts = np.column_stack([px, py])
+            ok = self.check(pts, pts + 1e-6, np.full(len(pts), own.t_s))
+            if ok.any():
+                i = int(np.flatnonzero(ok)[0])
+                speeds, rates = self._controls()
+                ex, ey, _ = move_many(np.full(len(speeds), own.east_m),
+                                      np.full(len(speeds), own.north_m),
+                                      np.full(len(speeds), own.heading_rad), speeds, rates,
+                                      self.settings.step_s)
+                # Stay clear of buildings while crossing shadow: only obstacle-free steps.
+                free = self.world.obstacle_free(
+                    np.column_stack([np.full(len(speeds), own.east_m),
+                                     np.full(len(speeds), own.north_m)]),
+                    np.column_stack([ex, ey])) & self.world.in_area(np.column_stack([ex, ey]))
+                if free.any():
+                    d = np.hypot(ex - px[i], ey - py[i])
+                    d[~free] = np.inf
+                    j = int(np.argmin(d))
+                    return UnicycleCommand(float(speeds[j]), float(rates[j]))
+        return UnicycleCommand(0.0, 0.0)
+
+    def _avoid_command(self, own: VehicleState, fleet: FleetView,
+                       close: tuple[int, ...]) -> UnicycleCommand:
+        """The valid step that ends farthest from the UAVs we give way to (their positions
+        extrapolated one step along their heading)."""
+        speeds, rates, ok = self._valid_controls(own)
+        dt = self.settings.step_s
+        n = len(speeds)
+        ex, ey, _ = move_many(np.full(n, own.east_m), np.full(n, own.north_m),
+                              np.full(n, own.heading_rad), speeds, rates, dt)
+        clearance = np.full(n, np.inf)
+        for p in fleet.peers:
+            if p.uav_id in close:
+                px = p.east_m + p.speed_m_s * dt * math.cos(p.heading_rad)
+                py = p.north_m + p.speed_m_s * dt * math.sin(p.heading_rad)
+                clearance = np.minimum(clearance, np.hypot(ex - px, ey - py))
+        if not ok.any():
+            return self._escape_command(own)
+        clearance[~ok] = -np.inf
+        i = int(np.argmax(clearance))
+        return UnicycleCommand(float(speeds[i]), float(rates[i]))
+
+    def _out(self, command: UnicycleCommand, events: list[NavEvent]) -> NavigatorOutput:
+        return NavigatorOutput(command, tuple(events), self.state.mode, self.state.nn)
+
+
+def _expected_position(point, t_s: float) -> tuple[float, float]:
+    """Where the plan puts the UAV at t (within the step that starts at `point`)."""
+    dt = max(0.0, t_s - point.t_s)
+    x, y, _ = move(point.east_m, point.north_m, point.heading_rad, point.speed_m_s,
+                   point.yaw_rate_rad_s, dt)
+    return x, y
+
+
+def _count(stats: NavigatorStats, plan: InterceptPlan) -> NavigatorStats:
+    return replace(stats, plans=stats.plans + 1, found=stats.found + int(plan.found),
+                   failures=stats.failures + int(not plan.found), nodes=stats.nodes + plan.nodes,
+                   plan_times_s=stats.plan_times_s + (plan.plan_time_s,))
