@@ -8,10 +8,14 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import numpy as np
+
 from autonomy.energy import mission_margin_j
 from autonomy.scenario import Scenario, UavSpec
 from autonomy.sun import sun_at
 from autonomy.world import World
+
+SHADOW_SAMPLES = 25                 # instants at which a moving sun's shadow share is measured
 
 
 @dataclass(frozen=True)
@@ -45,7 +49,7 @@ class CheckReport:
     buildings_total: int
     buildings_obstacles: int        # taller than z: the UAVs must fly around them
     shadow_fraction_start: float    # of D at altitude z at t = 0
-    shadow_fraction_max: float      # over the mission (same as start for a fixed sun)
+    shadow_fraction_max: float      # over up to SHADOW_SAMPLES instants of the mission
     n_targets: int
     uavs: tuple[UavEnergy, ...]
 
@@ -105,7 +109,10 @@ def uav_energy(uav: UavSpec, scenario: Scenario) -> UavEnergy:
 def check_scenario(scenario: Scenario) -> CheckReport:
     world = World.from_scenario(scenario)
     sun0 = sun_at(scenario.sun, scenario.origin, 0.0)
-    fractions = [world.shadow_fraction(start) for start, _ in sun_sample_times(scenario)]
+    starts = [start for start, _ in sun_sample_times(scenario)]
+    # Shadow unions cost milliseconds each: a long mission is sampled, not swept.
+    picks = np.unique(np.linspace(0, len(starts) - 1, min(len(starts), SHADOW_SAMPLES)).round())
+    fractions = [world.shadow_fraction(starts[int(k)]) for k in picks]
     z = scenario.altitude_m
     return CheckReport(
         scenario=scenario.name,

@@ -57,6 +57,7 @@ PLANNER_BOUNDS: dict[str, tuple[float | None, float | None, bool, bool]] = {
 
 MAX_AREA_SIDE_M = 50_000.0      # beyond this the local tangent-plane frame is too coarse
 MAX_DURATION_S = 7 * 86400.0
+MAX_SUN_UPDATES = 100_000       # each is a solar-position and a shadow computation
 
 
 # --- YAML with the errors people actually make ---------------------------------------------
@@ -552,6 +553,10 @@ def _check_sun_up(ctx: _Ctx, scenario: Scenario) -> None:
         return
     times = [0.0]
     if spec.varying:
+        updates = scenario.duration_s / spec.update_period_s
+        if updates > MAX_SUN_UPDATES:
+            raise ctx.error("sun.update_period_s", f"{updates:.0f} sun updates over the mission "
+                                                   f"(at most {MAX_SUN_UPDATES}): raise the period")
         times = list(np.arange(0.0, scenario.duration_s, spec.update_period_s)) + [scenario.duration_s]
     for t in times:
         el = sun_at(spec, scenario.origin, float(t)).elevation_rad

@@ -183,6 +183,8 @@ def mutate(fn):
     (lambda d: d.update(sun={"start_utc": "yesterday"}), "sun.start_utc", "ISO-8601"),
     (lambda d: d.update(sun={"start_utc": "2024-06-21T03:00:00Z"}), "sun.start_utc", "below the horizon"),
     (lambda d: d["sun"].update(start_utc="2024-06-21T16:00:00Z"), "sun.start_utc", "not both"),
+    (lambda d: d.update(sun={"start_utc": "2024-06-21T16:00:00Z", "varying": True,
+                             "update_period_s": 0.001}), "sun.update_period_s", "sun updates"),
     (lambda d: d.update(buildings_geojson={"file": "nope.geojson"}), "buildings_geojson.file", "file not found"),
 ])
 def test_each_bad_input_names_file_field_and_problem(fn, field, words):
