@@ -117,9 +117,29 @@ def run(args: argparse.Namespace) -> int:
         uav_max_speed_m_s=args.vmax, uav_max_yaw_rate_rad_s=args.omega_max,
         battery_capacity_j=args.battery_wh * 3600.0, sun_azimuth_deg=args.sun[0] % 360.0,
         sun_elevation_deg=args.sun[1], seed=args.seed)
-    argv = sys.argv[sys.argv.index("generate") + 1:] if "generate" in sys.argv else []
-    command = "sunpatrol generate " + " ".join(shlex.quote(a) for a in argv)
-    return main(GenerateConfig(params, args.seed, args.out, command.strip()))
+    return main(GenerateConfig(params, args.seed, args.out, _command_line(args)))
+
+
+def _command_line(args: argparse.Namespace) -> str:
+    """The command with every option spelled out, so the file can be rebuilt even after a
+    default changes."""
+    def num(v: float) -> str:
+        return f"{v:g}"
+
+    parts = ["sunpatrol", "generate", "--seed", str(args.seed), "--uavs", str(args.uavs),
+             "--targets", str(args.targets), "--speed", ":".join(map(num, args.speed)),
+             "--size", ",".join(map(num, args.size)), "--block", num(args.block),
+             "--street", num(args.street), "--lots", str(args.lots),
+             "--density", num(args.density), "--heights", ":".join(map(num, args.heights)),
+             "--altitude", num(args.altitude), "--duration", num(args.duration),
+             "--radius", num(args.radius), "--vmax", num(args.vmax),
+             "--omega-max", num(args.omega_max), "--battery-wh", num(args.battery_wh),
+             "--sun", ",".join(map(num, args.sun))]
+    if args.name:
+        parts += ["--name", args.name]
+    if args.out:
+        parts += ["--out", str(args.out)]
+    return " ".join(shlex.quote(p) for p in parts)
 
 
 def main(config: GenerateConfig) -> int:
