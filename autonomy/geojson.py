@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 from shapely.geometry import Polygon
-from shapely.validation import explain_validity
 
 from autonomy.errors import ScenarioError
 from autonomy.scenario import Building, GeoOrigin
@@ -259,7 +258,3 @@ def _simple(rings: list) -> bool:
     poly = Polygon(rings[0], holes=rings[1:])
     return poly.is_valid and poly.area > 0.0
 
-
-def explain_polygon(rings: list) -> str:
-    """Why a ring set is not a simple polygon (for messages)."""
-    return explain_validity(Polygon(rings[0], holes=rings[1:]))
