@@ -306,7 +306,9 @@ class Encoder:
             0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, INT16_MAX,
             [UINT16_MAX] * 10, 0, 0, 0, 0, 0, 0, [0] * 4, 0, 0)
         self._ext = mavlink.MAVLink_extended_sys_state_message(0, 0)
-        self._nvf = mavlink.MAVLink_named_value_float_message(0, NAMED_SOLAR, 0.0)
+        # One object per name: pymavlink packs char fields from a private raw copy.
+        self._nvf = tuple(mavlink.MAVLink_named_value_float_message(0, name, 0.0)
+                          for name in (NAMED_SOLAR, NAMED_SUNLIT, NAMED_BLDG))
         self._builders = {
             MsgId.HEARTBEAT: self._heartbeat, MsgId.SYS_STATUS: self._sys_status,
             MsgId.SYSTEM_TIME: self._system_time, MsgId.GPS_RAW_INT: self._gps_raw,
@@ -435,13 +437,11 @@ class Encoder:
         return self._pack(m)
 
     def _named_values(self, s: Snapshot) -> list[bytes]:
-        m = self._nvf
-        m.time_boot_ms = _boot_ms(s)
+        boot_ms = _boot_ms(s)
+        values = (s.state.solar_w, 1.0 if s.state.sunlit else 0.0, float(s.building_entries))
         out = []
-        for name, value in ((NAMED_SOLAR, s.state.solar_w), (NAMED_SUNLIT,
-                            1.0 if s.state.sunlit else 0.0), (NAMED_BLDG,
-                            float(s.building_entries))):
-            m.name = name
+        for m, value in zip(self._nvf, values):
+            m.time_boot_ms = boot_ms
             m.value = value
             out.append(self._pack(m))
         return out

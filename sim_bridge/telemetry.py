@@ -165,7 +165,8 @@ class TelemetrySchedule:
         due = self._due_cache
         due.clear()
         for msg, nxt in self._next_s.items():
-            if t_s >= nxt:
+            # The tolerance absorbs float drift of accumulated periods on a tick grid.
+            if t_s >= nxt - 1e-9:
                 period = self.interval_s[msg]
                 if period <= 0.0:
                     self._next_s[msg] = math.inf

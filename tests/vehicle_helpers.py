@@ -24,7 +24,7 @@ IN_SUN, IN_SHADOW, IN_BUILDING, EMPTY, LOW_ENERGY = 0, 1, 2, 3, 4
 SMALL_BATTERY_J = 10.0 * 3600.0
 
 
-def test_city() -> Scenario:
+def make_city() -> Scenario:
     """Sun from the south at 45 deg. 'tower' (120 m) shades the strip north of it at z = 65 m
     for (120 - 65) / tan 45 = 55 m (north to 555 m); 'low' (30 m) is a building a vehicle can
     fly into. Scenario files require sunlit starts outside buildings, so the tests fly there."""
@@ -46,7 +46,7 @@ def test_city() -> Scenario:
 
 
 def write_city(path: Path) -> Path:
-    path.write_text(yaml.safe_dump(scenario_to_dict(test_city()), sort_keys=False))
+    path.write_text(yaml.safe_dump(scenario_to_dict(make_city()), sort_keys=False))
     return path
 
 
@@ -63,8 +63,10 @@ class GroundStation:
         self.heartbeat_every_s = heartbeat_every_s
         self.heartbeats = True
         self._last_hb = 0.0
+        self._last_stream = 0.0
         self.target_system = 0
         self.statustexts: list[str] = []
+        self.streaming = None          # a callable re-sent with each heartbeat (a setpoint)
 
     @property
     def mav(self):
@@ -79,6 +81,18 @@ class GroundStation:
             self._last_hb = now
             self.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS,
                                     mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        if self.streaming is not None and now - self._last_stream > self.heartbeat_every_s:
+            self._last_stream = now
+            self.streaming()
+
+    def drain(self) -> None:
+        """Drop what is queued, so the next recv() sees fresh telemetry."""
+        while True:
+            m = self.conn.recv_match(blocking=False)
+            if m is None:
+                return
+            if m.get_type() == "STATUSTEXT":
+                self.statustexts.append(m.text)
 
     def recv(self, types=None, timeout_s: float = 5.0, condition=None):
         """The next message of `types` (name or list) passing `condition`, or None."""
@@ -161,6 +175,8 @@ class GroundStation:
         return pos
 
     def position(self, timeout_s: float = 5.0):
+        """The next LOCAL_POSITION_NED after everything already queued."""
+        self.drain()
         m = self.recv("LOCAL_POSITION_NED", timeout_s=timeout_s)
         assert m is not None
         return m
