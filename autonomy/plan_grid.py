@@ -6,8 +6,8 @@ segment stay in D, clear of buildings taller than z and out of shadow?") with ta
 and errs only on the safe side:
 
 - a cell is *free* when the disc of radius rho = cell * sqrt(2) / 2 + spacing / 2 around its
-  centre misses both the grown obstacles and the shadows (shapely: the centre lies outside the
-  invalid set grown by rho);
+  centre lies inside D and misses both the grown obstacles and the shadows (shapely: the
+  centre lies outside the invalid set grown by rho);
 - a segment is sampled every <= `spacing_m`; every point of it lies within spacing / 2 of a
   sample, every sample within cell * sqrt(2) / 2 of its cell's centre, so if all sampled cells are
   free the whole segment is clear of the invalid set.
@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
+
+from autonomy.rrt import move_many
 
 
 _QUAD_SEGS = 4
@@ -87,7 +89,9 @@ class GridMotionCheck:
         gx, gy = np.meshgrid(cx, cy, indexing="ij")
         if self._obstacles_grown is None:
             self._obstacles_grown = _grown(self.world.obstacles, self.margin_m)
-        free = np.ones(gx.shape, dtype=bool)
+        r = self.margin_m
+        free = ((gx - r >= a.east_min_m) & (gx + r <= a.east_max_m)
+                & (gy - r >= a.north_min_m) & (gy + r <= a.north_max_m))
         for geom in (self._obstacles_grown, _grown(self.world.shadows(t_s), self.margin_m)):
             if geom is not None:
                 free &= ~shapely.intersects_xy(geom, gx, gy)
@@ -95,6 +99,28 @@ class GridMotionCheck:
 
     def in_area(self, xy: np.ndarray) -> np.ndarray:
         return self.world.in_area(xy)
+
+    def motions_valid(self, x: np.ndarray, y: np.ndarray, th: np.ndarray, v: np.ndarray,
+                      w: np.ndarray, t_s: np.ndarray, dt_s: float) -> np.ndarray:
+        """Whole unicycle arcs (v, w held for dt from (x, y, th) at t): sampled every
+        <= spacing_m of arc length, so every arc point is within spacing / 2 of a sample."""
+        x = np.asarray(x, dtype=float)
+        if x.size == 0:
+            return np.zeros(0, dtype=bool)
+        v = np.asarray(v, dtype=float)
+        n = int(np.ceil(float(np.abs(v).max()) * dt_s / self.spacing_m)) + 1
+        u = np.linspace(0.0, dt_s, max(2, n))[None, :]
+        px, py, _ = move_many(x[:, None], np.asarray(y, float)[:, None],
+                              np.asarray(th, float)[:, None], v[:, None],
+                              np.asarray(w, float)[:, None], u)
+        t = np.asarray(t_s, dtype=float).reshape(-1)
+        if t.size and self._sun(float(t.min())) == self._sun(float(t.max())):
+            return self.grid(float(t.min())).lookup(px, py).all(axis=1)
+        out = np.ones(len(x), dtype=bool)
+        for t_u in np.unique(t):
+            sel = t == t_u
+            out[sel] = self.grid(float(t_u)).lookup(px[sel], py[sel]).all(axis=1)
+        return out
 
     def __call__(self, a_xy: np.ndarray, b_xy: np.ndarray, t_s: np.ndarray) -> np.ndarray:
         a_xy = np.asarray(a_xy, dtype=float).reshape(-1, 2)

@@ -49,6 +49,9 @@ from autonomy.vehicle import VehicleModel, VehicleState, move, wrap_angle
 TURN_FRACTIONS = (-1.0, -0.5, 0.0, 0.5, 1.0)
 # Sub-arcs per step for the motion check: at 10 m/s and delta = 1 s a side is <= 2.5 m.
 SUBSTEPS = 4
+# Steps an ordinary sample is steered toward before the next sample (RRT-Connect's EXTEND
+# repeated): fewer, longer growth rounds.
+EXTEND_STEPS = 4
 # Greedy connect length cap, in steps, so one goal sample cannot eat the whole budget.
 CONNECT_STEPS = 80
 # The pursuit is checked and added in chunks so a blocked pursuit stops early.
@@ -233,6 +236,7 @@ class _Tree:
         self.parent = np.full(capacity, -1, dtype=np.int64)
         self.k = np.zeros(capacity, dtype=np.int64)
         self.connected = np.zeros(capacity, dtype=bool)
+        self.gap_m = np.full(capacity, np.inf)   # distance to the target at the vertex's time
         self.x[0], self.y[0], self.th[0] = x0, y0, th0
         self.n = 1
 
@@ -294,7 +298,11 @@ def steer(x: np.ndarray, y: np.ndarray, th: np.ndarray, toward: np.ndarray,
 
 def is_valid(check: MotionCheck, x: np.ndarray, y: np.ndarray, th: np.ndarray, v: np.ndarray,
              w: np.ndarray, t_s: np.ndarray, dt_s: float) -> np.ndarray:
-    """For M motions starting at times t_s: does the whole arc stay valid?"""
+    """For M motions starting at times t_s: does the whole arc stay valid? A check that has
+    `motions_valid(x, y, th, v, w, t_s, dt_s)` answers for whole arcs itself (the grid does)."""
+    fast = getattr(check, "motions_valid", None)
+    if fast is not None:
+        return fast(x, y, th, v, w, t_s, dt_s)
     starts, ends, _ = motion_triangles(x, y, th, v, w, dt_s)
     m, s = starts.shape[:2]
     h = dt_s / SUBSTEPS
@@ -306,10 +314,15 @@ def is_valid(check: MotionCheck, x: np.ndarray, y: np.ndarray, th: np.ndarray, v
 
 
 def reached(world, target: Trajectory, radius_m: float, t0_s: float, dt_s: float,
-            x: np.ndarray, y: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """Termination test of Alg. 1 for vertices (x, y, k): d(t0 + k delta) <= R and camera LoS."""
+            x: np.ndarray, y: np.ndarray, k: np.ndarray, *, gap_out: np.ndarray | None = None,
+            gap_idx: np.ndarray | None = None) -> np.ndarray:
+    """Termination test of Alg. 1 for vertices (x, y, k): d(t0 + k delta) <= R and camera LoS.
+    The distances d are also written to gap_out[gap_idx] when given."""
     q = target.positions(t0_s + k * dt_s)
-    close = np.hypot(x - q[:, 0], y - q[:, 1]) <= radius_m
+    gap = np.hypot(x - q[:, 0], y - q[:, 1])
+    if gap_out is not None:
+        gap_out[gap_idx] = gap
+    close = gap <= radius_m
     out = np.zeros(len(x), dtype=bool)
     idx = np.flatnonzero(close)
     if idx.size:
@@ -322,7 +335,7 @@ def plan_intercept(start: VehicleState, target: Trajectory, world, model: Vehicl
                    radius_m: float, settings: PlannerSettings, rng: np.random.Generator, *,
                    is_valid: MotionCheck | None = None,
                    clock: Callable[[], float] = time.perf_counter,
-                   speed_m_s: float | None = None, batch_size: int = 16) -> InterceptPlan:
+                   speed_m_s: float | None = None, batch_size: int = 32) -> InterceptPlan:
     """Plan a path from `start` (pose and time) that brings the target under surveillance.
 
     `is_valid` replaces the default `WorldMotionCheck(world)` (e.g. to add other UAVs' paths);
@@ -350,7 +363,7 @@ def plan_intercept(start: VehicleState, target: Trajectory, world, model: Vehicl
                       "start is outside D, inside a building's safety zone or in shadow")
     tree = _Tree(max(2, int(settings.max_nodes)), x0, y0, th0)
     if reached(world, target, radius_m, t0, dt, np.array([x0]), np.array([y0]),
-               np.array([0]))[0]:
+               np.array([0]), gap_out=tree.gap_m, gap_idx=np.array([0]))[0]:
         return _found(tree, 0, t0, dt, target, began, clock)
 
     # Steps at which the target is not provably out of reach: the goal samples.
@@ -377,10 +390,11 @@ def plan_intercept(start: VehicleState, target: Trajectory, world, model: Vehicl
             return result(PlanStatus.NO_TARGET_IN_HORIZON,
                           "every branch reached the horizon without an intercept", nodes=tree.n)
         parents = nearest(tree, points, max_k)
-        # A goal sample whose nearest vertex was already pursued from is an ordinary sample.
+        # A goal sample is pursued from its nearest vertex, once per vertex (the pursuit from
+        # a vertex is deterministic); otherwise it is an ordinary sample.
         pursue = goal & ~tree.connected[parents]
-        hit = _extend(tree, parents[~pursue], points[~pursue], speeds, rates, dt, t0, check,
-                      world, target, radius_m)
+        hit = _extend(tree, parents[~pursue], points[~pursue], speeds, rates, dt, t0, max_k,
+                      check, world, target, radius_m)
         if hit is None:
             for parent in np.unique(parents[pursue]):
                 hit = _connect(tree, int(parent), speeds, rates, dt, t0, max_k, check, world,
@@ -392,22 +406,52 @@ def plan_intercept(start: VehicleState, target: Trajectory, world, model: Vehicl
 
 
 def _extend(tree: _Tree, parents: np.ndarray, points: np.ndarray, speeds: np.ndarray,
-            rates: np.ndarray, dt: float, t0: float, check: MotionCheck, world,
+            rates: np.ndarray, dt: float, t0: float, max_k: int, check: MotionCheck, world,
             target: Trajectory, radius_m: float) -> int | None:
-    """One RRT step for each (parent, sample): steer, check, add. Returns a reached vertex."""
-    if len(parents) == 0:
+    """RRT steps for each (parent, sample): steer, and keep steering toward the same sample for
+    up to EXTEND_STEPS steps (until within one step of it), check every motion, add each valid
+    prefix. Returns a reached vertex or None."""
+    m = len(parents)
+    if m == 0:
         return None
-    px, py, pth = tree.x[parents], tree.y[parents], tree.th[parents]
-    v, w = steer(px, py, pth, points, speeds, rates, dt)
-    ok = is_valid(check, px, py, pth, v, w, t0 + tree.k[parents] * dt, dt)
-    added = []
-    for i in np.flatnonzero(ok):
-        if tree.full:
+    x, y, th = tree.x[parents], tree.y[parents], tree.th[parents]
+    k = tree.k[parents]
+    reach = np.abs(speeds).max() * dt
+    live = np.ones(m, dtype=bool)
+    xs, ys, ths, vs, ws, ks, lives = [], [], [], [], [], [], []
+    for _ in range(EXTEND_STEPS):
+        v, w = steer(x, y, th, points, speeds, rates, dt)
+        live = live & (k < max_k)
+        xs.append(x), ys.append(y), ths.append(th), vs.append(v), ws.append(w), ks.append(k)
+        lives.append(live)
+        x, y, th = move_many(x, y, th, v, w, dt)
+        k = k + 1
+        live = live & (np.hypot(points[:, 0] - x, points[:, 1] - y) > reach)
+        if not live.any():
             break
-        nx, ny, nth = move(float(px[i]), float(py[i]), float(pth[i]), float(v[i]),
-                           float(w[i]), dt)
-        added.append(tree.add(nx, ny, wrap_angle(nth), float(v[i]), float(w[i]),
-                              int(parents[i])))
+    n = len(xs)
+    cat = lambda arrs: np.stack(arrs, axis=1).reshape(-1)   # (m, n) row-major: per sample
+    live_all = cat(lives)
+    ok = np.zeros(m * n, dtype=bool)
+    idx = np.flatnonzero(live_all)
+    if idx.size:
+        ok[idx] = is_valid(check, cat(xs)[idx], cat(ys)[idx], cat(ths)[idx], cat(vs)[idx],
+                           cat(ws)[idx], t0 + cat(ks)[idx] * dt, dt)
+    ok = ok.reshape(m, n)
+    # Only a prefix of valid motions joins the tree.
+    prefix = np.cumprod(ok, axis=1).sum(axis=1)
+    v_all, w_all = np.stack(vs, axis=1), np.stack(ws, axis=1)
+    added = []
+    for i in np.flatnonzero(prefix):
+        prev = int(parents[i])
+        for j in range(int(prefix[i])):
+            if tree.full:
+                break
+            vv, ww = float(v_all[i, j]), float(w_all[i, j])
+            nx, ny, nth = move(float(tree.x[prev]), float(tree.y[prev]), float(tree.th[prev]),
+                               vv, ww, dt)
+            prev = tree.add(nx, ny, wrap_angle(nth), vv, ww, prev)
+            added.append(prev)
     return _first_reached(tree, added, t0, dt, world, target, radius_m)
 
 
@@ -465,7 +509,8 @@ def _first_reached(tree: _Tree, added: list[int], t0: float, dt: float, world,
     if not added:
         return None
     idx = np.array(added)
-    hits = reached(world, target, radius_m, t0, dt, tree.x[idx], tree.y[idx], tree.k[idx])
+    hits = reached(world, target, radius_m, t0, dt, tree.x[idx], tree.y[idx], tree.k[idx],
+                   gap_out=tree.gap_m, gap_idx=idx)
     if not hits.any():
         return None
     cand = idx[hits]
