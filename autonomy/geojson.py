@@ -27,6 +27,7 @@ from autonomy.scenario import Building, GeoOrigin
 DEFAULT_HEIGHT_M = 10.0          # about a three-storey building, when nothing is tagged
 DEFAULT_LEVEL_HEIGHT_M = 3.0     # a typical storey (floor to floor)
 FEET_M = 0.3048
+MAX_DISTANCE_M = 20_000.0        # the flat local frame's error is ~30 m there; beyond, refuse
 
 WGS84_A_M = 6_378_137.0
 WGS84_E2 = 6.694_379_990_14e-3
@@ -172,6 +173,19 @@ def _features(doc: Any, name: str) -> list:
     raise ScenarioError(f"GeoJSON type {kind!r} is not a FeatureCollection or Feature", file=name)
 
 
+def _check_crs(doc: dict, name: str) -> None:
+    """RFC 7946 GeoJSON is always WGS-84 lon/lat; the 2008 format could name another CRS."""
+    crs = doc.get("crs")
+    if crs is None:
+        return
+    props = crs.get("properties") if isinstance(crs, dict) else None
+    label = props.get("name") if isinstance(props, dict) else None
+    label = label if isinstance(label, str) else repr(crs)
+    if not any(tag in label.upper() for tag in ("CRS84", "4326")):
+        raise ScenarioError(f"coordinates are in {label}; only WGS-84 lon/lat (RFC 7946, "
+                            f"EPSG:4326 / CRS84) is supported", file=name)
+
+
 def import_buildings(path: str | os.PathLike, origin: GeoOrigin, *,
                      default_height_m: float = DEFAULT_HEIGHT_M,
                      level_height_m: float = DEFAULT_LEVEL_HEIGHT_M) -> ImportResult:
@@ -191,6 +205,7 @@ def import_buildings(path: str | os.PathLike, origin: GeoOrigin, *,
         raise ScenarioError(f"cannot read: {exc.strerror or exc}", file=name) from None
     proj = LocalProjection(origin)
     features = _features(doc, name)
+    _check_crs(doc, name)
     buildings: list[Building] = []
     n_tag = n_levels = n_default = n_bad_height = 0
     skip = {"not_polygon": 0, "no_geometry": 0, "bad_coordinates": 0, "not_simple": 0}
@@ -228,6 +243,13 @@ def import_buildings(path: str | os.PathLike, origin: GeoOrigin, *,
         if any(not _simple(rings) for rings in parts):
             skip["not_simple"] += 1
             continue
+        far = max(math.hypot(e, n) for rings in parts for ring in rings for e, n in ring)
+        if far > MAX_DISTANCE_M:
+            raise ScenarioError(
+                f"feature {index} ({_feature_id(feature, index)}) lies {far / 1000.0:.0f} km from "
+                f"the origin {origin.lat_deg:g},{origin.lon_deg:g} (at most "
+                f"{MAX_DISTANCE_M / 1000.0:g} km): wrong origin, or coordinates not lon/lat?",
+                file=name)
         props = feature.get("properties")
         props = props if isinstance(props, dict) else {}
         height = parse_height_m(props["height"]) if "height" in props else None

@@ -119,6 +119,23 @@ def test_broken_files_raise_one_clear_error(tmp_path, content, words):
     assert words in str(info.value) and str(p) in str(info.value)
 
 
+def test_other_crs_and_far_away_data_are_refused(tmp_path):
+    p = tmp_path / "merc.geojson"
+    p.write_text(json.dumps({"type": "FeatureCollection", "features": [],
+                             "crs": {"type": "name", "properties": {"name": "EPSG:3857"}}}))
+    with pytest.raises(ScenarioError, match="EPSG:3857"):
+        import_buildings(p, NYC)
+    ok = tmp_path / "crs84.geojson"
+    ok.write_text(json.dumps({"type": "FeatureCollection", "features": [], "crs": {
+        "type": "name", "properties": {"name": "urn:ogc:def:crs:OGC:1.3:CRS84"}}}))
+    assert import_buildings(ok, NYC).kept == 0
+    # lat/lon swapped: the footprint lands thousands of km away.
+    swapped = write(tmp_path, [feature({"type": "Polygon", "coordinates": [
+        [[lat, lon] for lon, lat in square(NYC.lon_deg, NYC.lat_deg)]]})])
+    with pytest.raises(ScenarioError, match="km from the origin"):
+        import_buildings(swapped, NYC)
+
+
 def test_missing_file(tmp_path):
     with pytest.raises(ScenarioError, match="file not found"):
         import_buildings(tmp_path / "nope.geojson", NYC)
