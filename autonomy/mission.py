@@ -47,21 +47,24 @@ class FleetView:
 
     t_s: float
     uav_index: int
-    states: tuple[VehicleState, ...]
+    states: tuple[VehicleState, ...]         # per UAV, in scenario order
+    target_xy: tuple[tuple[float, float], ...]  # per target: true position at t
     last_visit_s: tuple[float | None, ...]   # per target: last covered sample, None if never
     covered_now: tuple[bool, ...]            # per target: s_j(t) (any UAV)
     covered_by_me: tuple[bool, ...]          # per target: covered by this UAV at t
-    claims: tuple[int | None, ...]           # per UAV: target index it pursues, None if none
+    claims: tuple[int | None, ...]           # per UAV: target id it pursues, None if none
 
 
 @dataclass(frozen=True)
 class PlannerStats:
     """Planner figures of one UAV over a mission."""
 
-    plans: int = 0
-    failures: int = 0
-    nodes: int = 0
-    plan_times_s: tuple[float, ...] = ()
+    plans: int = 0                              # Alg. 1 calls
+    failures: int = 0                           # calls that found no intercept
+    nodes: int = 0                              # tree vertices over all calls
+    plan_times_s: tuple[float, ...] = ()        # per call, wall clock
+    decision_times_s: tuple[float, ...] = ()    # per decision (all candidates' plans)
+    failed_decisions: int = 0                   # decisions where no candidate had a plan
 
 
 class Pilot(Protocol):
@@ -140,10 +143,12 @@ class MissionResult:
 
     @property
     def planner(self) -> PlannerStats:
-        times = tuple(x for u in self.uavs for x in u.planner.plan_times_s)
-        return PlannerStats(sum(u.planner.plans for u in self.uavs),
-                            sum(u.planner.failures for u in self.uavs),
-                            sum(u.planner.nodes for u in self.uavs), times)
+        ps = [u.planner for u in self.uavs]
+        return PlannerStats(sum(p.plans for p in ps), sum(p.failures for p in ps),
+                            sum(p.nodes for p in ps),
+                            tuple(x for p in ps for x in p.plan_times_s),
+                            tuple(x for p in ps for x in p.decision_times_s),
+                            sum(p.failed_decisions for p in ps))
 
     @property
     def collisions(self) -> int:
@@ -228,7 +233,8 @@ def simulate(scenario: Scenario, pilot_factory: PilotFactory, *, seed: int,
         shared = tuple(bool(c) for c in coverage[k])
         visits_now = tuple(last_visit)
         all_states = tuple(states)
-        commands = [pilot.update(FleetView(t_s, i, all_states, visits_now, shared,
+        where = tuple((float(x), float(y)) for x, y in target_xy[k])
+        commands = [pilot.update(FleetView(t_s, i, all_states, where, visits_now, shared,
                                            tuple(bool(c) for c in cov[i]), claims))
                     for i, pilot in enumerate(pilots)]
         states = [step(s, c, dt_s, m, world) for s, c, m in zip(states, commands, models)]
@@ -365,13 +371,56 @@ def report_dict(result: MissionResult, *, scenario_file: str | None = None) -> d
             "plan_time_p50_s": percentile(p.plan_times_s, 50),
             "plan_time_p95_s": percentile(p.plan_times_s, 95),
             "plan_time_max_s": max(p.plan_times_s) if p.plan_times_s else None,
+            "decisions": len(p.decision_times_s),
+            "failed_decisions": p.failed_decisions,
+            "decision_time_p50_s": percentile(p.decision_times_s, 50),
+            "decision_time_p95_s": percentile(p.decision_times_s, 95),
         },
     }
 
 
+class NavigatorPilot:
+    """The paper's per-UAV decision logic, `autonomy.navigator.Navigator`, fed from the
+    simulator's shared state: peers with their claims, the shared last-visit times, and each
+    target's true position now with its known trajectory as the prediction."""
+
+    def __init__(self, scenario: Scenario, world: World, trajectories: tuple[Trajectory, ...],
+                 index: int, rng: np.random.Generator):
+        from autonomy.navigator import Navigator
+
+        spec = scenario.uavs[index]
+        self.index = index
+        self.uav_ids = tuple(u.id for u in scenario.uavs)
+        self.trajectories = trajectories
+        self.navigator = Navigator(spec.id, world, vehicle_model(spec), spec.footprint_radius_m,
+                                   scenario.planner, rng)
+
+    @property
+    def claim(self) -> int | None:
+        return self.navigator.claim
+
+    def stats(self) -> PlannerStats:
+        s = self.navigator.stats
+        return PlannerStats(s.plans, s.failures, s.nodes, s.plan_times_s, s.decision_times_s,
+                            s.failed_decisions)
+
+    def update(self, view: FleetView) -> UnicycleCommand:
+        from autonomy.navigator import FleetView as NavFleetView
+        from autonomy.navigator import PeerView, TargetView
+
+        peers = tuple(PeerView(self.uav_ids[i], s.east_m, s.north_m, s.heading_rad,
+                               s.speed_m_s, view.claims[i])
+                      for i, s in enumerate(view.states) if i != self.index)
+        seen = {tr.target_id: t for tr, t in zip(self.trajectories, view.last_visit_s)
+                if t is not None}
+        targets = [TargetView(tr.target_id, x, y, tr)
+                   for tr, (x, y) in zip(self.trajectories, view.target_xy)]
+        out = self.navigator.update(view.t_s, view.states[self.index], NavFleetView(peers, seen),
+                                    targets)
+        return out.command
+
+
 def navigator_pilot(scenario: Scenario, world: World, trajectories: tuple[Trajectory, ...],
                     index: int, rng: np.random.Generator) -> Pilot:
-    """The paper's per-UAV decision logic (`autonomy.navigator.Navigator`) as a pilot."""
-    from autonomy.navigator import Navigator  # noqa: F401  (adapter below, once it lands)
-
-    raise NotImplementedError("navigator adapter")
+    """Pilot factory for `simulate`: the paper's Alg. 2/3 navigator."""
+    return NavigatorPilot(scenario, world, trajectories, index, rng)

@@ -46,7 +46,7 @@ class ChasePilot:
 
     @property
     def claim(self) -> int | None:
-        return self._claim
+        return None if self._claim is None else self.trajectories[self._claim].target_id
 
     def stats(self) -> PlannerStats:
         return PlannerStats(self.plans, 0, self.plans, tuple(0.001 * (k + 1)
@@ -56,13 +56,13 @@ class ChasePilot:
         me = view.states[self.index]
         if self._claim is None or view.covered_by_me[self._claim]:
             taken = {c for i, c in enumerate(view.claims) if i != self.index and c is not None}
-            free = [j for j in range(len(self.trajectories))
-                    if j not in taken and not view.covered_by_me[j]]
+            free = [j for j, tr in enumerate(self.trajectories)
+                    if tr.target_id not in taken and not view.covered_by_me[j]]
             self._claim = int(self.rng.choice(free)) if free else None
             self.plans += 1
         if self._claim is None:
             return UnicycleCommand(5.0, 0.5)
-        x, y = self.trajectories[self._claim].position(view.t_s)
+        x, y = view.target_xy[self._claim]
         error = wrap_angle(math.atan2(y - me.north_m, x - me.east_m) - me.heading_rad)
         return UnicycleCommand(float(self.rng.uniform(8.0, 10.0)), 2.0 * error)
 
