@@ -513,25 +513,42 @@ def _target(ctx: _Ctx, value: Any, path: str, area: Area) -> TargetSpec:
     return TargetSpec(_identifier(ctx, m, path, integer=True), wps)
 
 
+def _planner_kind(f: dataclasses.Field) -> tuple[str, bool]:
+    """('bool' | 'int' | 'float' | 'str' | other, optional) from a field's annotation, which is
+    a string here (`from __future__ import annotations` in autonomy.scenario)."""
+    text = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+    parts = [p.strip() for p in text.replace("Optional[", "").rstrip("]").split("|")]
+    optional = "None" in parts
+    kinds = [p for p in parts if p != "None"]
+    return (kinds[0] if len(kinds) == 1 else text), optional
+
+
 def _planner(ctx: _Ctx, value: Any) -> PlannerSettings:
     fields = {f.name: f for f in dataclasses.fields(PlannerSettings)}
     m = _mapping(ctx, value, "planner", tuple(fields))
-    base = PlannerSettings()
     kwargs = {}
     for key, raw in m.items():
-        default = getattr(base, key)
+        kind, optional = _planner_kind(fields[key])
         path = _join("planner", key)
-        if isinstance(default, bool):
-            kwargs[key] = _bool(ctx, m, key, "planner", default)
-        elif isinstance(default, (int, float)):
+        if raw is None and optional:
+            kwargs[key] = None
+        elif kind == "bool":
+            kwargs[key] = _bool(ctx, m, key, "planner", False)
+        elif kind in ("int", "float"):
             lo, hi, lo_open, hi_open = PLANNER_BOUNDS.get(key, (None, None, False, False))
             kwargs[key] = _number_value(ctx, raw, path, lo=lo, hi=hi, lo_open=lo_open,
-                                        hi_open=hi_open, integer=isinstance(default, int))
-        elif isinstance(default, str):
+                                        hi_open=hi_open, integer=kind == "int")
+        elif kind == "str":
             kwargs[key] = _string(ctx, m, key, "planner", choices=PLANNER_CHOICES.get(key))
         else:
             raise ctx.error(path, "this setting cannot be given in a scenario file")
     return PlannerSettings(**kwargs)
+
+
+def _planner_dict(p: PlannerSettings) -> dict:
+    """The settings a scenario file can hold (plain bool / int / float / str, optional)."""
+    return {f.name: getattr(p, f.name) for f in dataclasses.fields(p)
+            if _planner_kind(f)[0] in ("bool", "int", "float", "str")}
 
 
 def _unique(ctx: _Ctx, items, section: str) -> None:
@@ -682,7 +699,7 @@ def scenario_to_dict(s: Scenario) -> dict:
         "uavs": [_uav_dict(u) for u in s.uavs],
         "targets": [{"id": t.id, "waypoints": [[w.t_s, w.east_m, w.north_m] for w in t.waypoints]}
                     for t in s.targets],
-        "planner": dataclasses.asdict(s.planner),
+        "planner": _planner_dict(s.planner),
     }
     if s.source_file is not None:
         out["source_file"] = s.source_file
