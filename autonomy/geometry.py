@@ -41,6 +41,7 @@ CONTACT_TOL_M = 1e-6
 _CHOP_MIN_EDGES = 32
 _EDGES_PER_CELL = 8.0
 _MAX_CELLS = 1 << 20
+_CELL_SCALE = 1.0
 
 _INTERIORS_MEET = "T********"  # DE-9IM: the interiors of the two geometries intersect
 
@@ -101,7 +102,8 @@ class PrismSet:
     parent: np.ndarray             # (P,) parent polygon of each piece
     box: np.ndarray                # (P, 4) piece bounds: xmin, ymin, xmax, ymax
     edge_start: np.ndarray         # (P + 1,) edges of piece k are edge_start[k]:edge_start[k+1]
-    edges: np.ndarray              # (E, 5): x0, y0, dx, dy, 1 / length
+    edges: np.ndarray              # (5, E): x0, y0, dx, dy, 1 / length (rows contiguous)
+    edge_box: np.ndarray           # (4, E): xmin, ymin, xmax, ymax of each edge
     grid_x0_m: float
     grid_y0_m: float
     cell_m: float
@@ -149,6 +151,11 @@ class PrismSet:
             counts.append(n)
         edges = np.concatenate(rows) if rows else np.zeros((0, 5))
         edge_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        ends = edges[:, :2] + edges[:, 2:4]
+        edge_box = np.column_stack([np.minimum(edges[:, 0], ends[:, 0]),
+                                    np.minimum(edges[:, 1], ends[:, 1]),
+                                    np.maximum(edges[:, 0], ends[:, 0]),
+                                    np.maximum(edges[:, 1], ends[:, 1])])
         box = (np.array([p.bounds for p in pieces], dtype=float) if pieces
                else np.zeros((0, 4)))
         # Cells about the size of a typical piece, no finer than one piece per cell on
@@ -157,7 +164,8 @@ class PrismSet:
             typical = float(np.median(np.maximum(box[:, 2] - box[:, 0], box[:, 3] - box[:, 1])))
         else:
             typical = 1.0
-        cell = max(typical, math.sqrt(area / max(len(pieces), 1)), math.sqrt(area / _MAX_CELLS),
+        cell = max(_CELL_SCALE * max(typical, math.sqrt(area / max(len(pieces), 1))),
+                   math.sqrt(area / _MAX_CELLS),
                    1e-3)
         nx = int(math.ceil(extent[0] / cell)) + 1
         ny = int(math.ceil(extent[1] / cell)) + 1
@@ -176,7 +184,8 @@ class PrismSet:
         order = np.argsort(cells, kind="stable")
         cell_items = items[order]
         cell_start = np.searchsorted(cells[order], np.arange(nx * ny + 1)).astype(np.int64)
-        return cls(polys, heights, parent_a, box, edge_start, edges,
+        return cls(polys, heights, parent_a, box, edge_start, np.ascontiguousarray(edges.T),
+                   np.ascontiguousarray(edge_box.T),
                    float(lo[0]), float(lo[1]), float(cell), nx, ny, cell_start, cell_items)
 
     def __len__(self) -> int:
@@ -330,19 +339,37 @@ class PrismSet:
     def _crossings(self, piece, ax, ay, bx, by) -> tuple[np.ndarray, np.ndarray]:
         """Narrow phase for (piece, 2D segment) pairs -> (the segment properly crosses an edge,
         so it enters the interior; some contact is too close for floats: ask GEOS)."""
-        sdx, sdy = bx - ax, by - ay
-        length = np.hypot(sdx, sdy)
-        point = length < CONTACT_TOL_M
-        safe = np.where(point, 1.0, length)
-        pair = np.column_stack([ax, ay, np.where(point, 1.0, sdx / safe),
-                                np.where(point, 0.0, sdy / safe), sdx, sdy])
+        tol = CONTACT_TOL_M
+        n_pairs = len(piece)
+        cross_pair = np.zeros(n_pairs, dtype=bool)
+        near_pair = np.zeros(n_pairs, dtype=bool)
         starts = self.edge_start[piece]
         counts = self.edge_start[piece + 1] - starts
         pe, k = _expand(counts)
-        e = self.edges[starts[pe] + k]
-        g = pair[pe]
-        x0, y0, edx, edy, einv = e[:, 0], e[:, 1], e[:, 2], e[:, 3], e[:, 4]
-        pax, pay, pux, puy, psx, psy = g[:, 0], g[:, 1], g[:, 2], g[:, 3], g[:, 4], g[:, 5]
+        e_idx = starts[pe] + k
+        # Cheap first cut: only edges whose box meets the segment's box can touch it.
+        # (Row-contiguous (fields, rows) arrays and np.take: about twice as fast as
+        # fancy-indexing (rows, fields) arrays here.)
+        sbox = np.take(np.stack([np.minimum(ax, bx) - tol, np.minimum(ay, by) - tol,
+                                 np.maximum(ax, bx) + tol, np.maximum(ay, by) + tol]),
+                       pe, axis=1)
+        eb = np.take(self.edge_box, e_idx, axis=1)
+        hit = eb[0] <= sbox[2]
+        hit &= eb[2] >= sbox[0]
+        hit &= eb[1] <= sbox[3]
+        hit &= eb[3] >= sbox[1]
+        rows = np.nonzero(hit)[0]
+        if len(rows) == 0:
+            return cross_pair, near_pair
+        pe, e_idx = pe[rows], e_idx[rows]
+        sdx, sdy = bx - ax, by - ay
+        length = np.hypot(sdx, sdy)
+        point = length < tol
+        safe = np.where(point, 1.0, length)
+        pair = np.stack([ax, ay, np.where(point, 1.0, sdx / safe),
+                         np.where(point, 0.0, sdy / safe), sdx, sdy])
+        x0, y0, edx, edy, einv = np.take(self.edges, e_idx, axis=1)
+        pax, pay, pux, puy, psx, psy = np.take(pair, pe, axis=1)
         rx = x0 - pax
         ry = y0 - pay
         # Signed distances of the edge's endpoints from the segment's line ...
@@ -352,11 +379,11 @@ class PrismSet:
         da = (edy * rx - edx * ry) * einv
         db = da + (edx * psy - edy * psx) * einv
         cross = (d0 * d1 < 0.0) & (da * db < 0.0)
-        tol = CONTACT_TOL_M
         near = (np.abs(d0) <= tol) | (np.abs(d1) <= tol) | (np.abs(da) <= tol) \
             | (np.abs(db) <= tol)
-        offsets = np.cumsum(counts) - counts
-        return np.logical_or.reduceat(cross, offsets), np.logical_or.reduceat(near, offsets)
+        cross_pair[pe[cross]] = True
+        near_pair[pe[near]] = True
+        return cross_pair, near_pair
 
     def _exact(self, parent, ax, ay, bx, by) -> np.ndarray:
         """GEOS decides the near-contact pairs: do the segment's and polygon's interiors meet?"""
