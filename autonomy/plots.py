@@ -204,14 +204,19 @@ def plot_revisit(run_dir: Path, scenario: Scenario, report: dict | None = None,
         since = np.where(np.isfinite(last), t - last, t)
         ax.fill_between(t, since, color="#cfd8e8", step=None)
         ax.plot(t, since, color="#33415c", lw=1.2)
+        # A visit can last one sample; draw at least 0.4 % of the mission so it stays visible.
+        min_bar_s = scenario.duration_s / 250.0
         for v in mine:
-            ax.axvspan(v.t_s, max(v.end_s, v.t_s + 0.5), color=uav_colour.get(v.uav, "green"),
-                       alpha=0.4, lw=0)
+            ax.axvspan(v.t_s, max(v.end_s, v.t_s + min_bar_s),
+                       color=uav_colour.get(v.uav, "green"), alpha=0.45, lw=0)
         info = per_target.get(spec.id)
         if info is not None:
             tau = info["revisit_s"]
             ax.axhline(tau, color="#d62728", lw=0.9, ls="--")
-            ax.text(0.995, 0.93, f"T{spec.id}: revisit {tau:.1f} s, {info['visits']} visits",
+            n_vis = info["visits"]
+            ax.text(0.995, 0.93, f"T{spec.id}: revisit (eq. 12) {tau:.1f} s, {n_vis} visit"
+                    f"{'' if n_vis == 1 else 's'}, longest gap incl. ends "
+                    f"{info['max_gap_with_ends_s']:.1f} s",
                     transform=ax.transAxes, ha="right", va="top", fontsize=8,
                     bbox=dict(fc="white", ec="none", alpha=0.8))
         ax.set_ylabel(f"T{spec.id}\nunseen (s)", fontsize=8)
@@ -220,7 +225,8 @@ def plot_revisit(run_dir: Path, scenario: Scenario, report: dict | None = None,
         ax.grid(alpha=0.3)
     axes[-1][0].set_xlabel("mission time (s)")
     axes[-1][0].set_xlim(0, scenario.duration_s)
-    title = "time since last visit (= linear uncertainty); coloured bars: visits, by UAV"
+    title = ("time since last visit (= linear uncertainty, sigma = 0); bars: visits, coloured by "
+             "UAV; dashed: revisit time")
     if report:
         title = (f"max revisit {report['max_revisit_s']:.1f} s (eq. 12), mean "
                  f"{report['mean_revisit_s']:.1f} s; " + title)
