@@ -40,8 +40,9 @@ import numpy as np
 
 from autonomy.choice import candidates, choose, partition, uncertainty
 from autonomy.plan_grid import GridMotionCheck
-from autonomy.rrt import (TURN_FRACTIONS, InterceptPlan, MotionCheck, cruise_speed_m_s,
-                          is_valid, move_many, plan_intercept)
+from autonomy.rrt import (TURN_FRACTIONS, InterceptPlan, MotionCheck, PlanStatus,
+                          WorldMotionCheck, cruise_speed_m_s, is_valid, move_many,
+                          plan_intercept)
 from autonomy.scenario import PlannerSettings
 from autonomy.trajectory import Trajectory
 from autonomy.vehicle import UnicycleCommand, VehicleModel, VehicleState, move
@@ -160,9 +161,24 @@ class Navigator:
         self.rng = rng
         self.config = config
         self.check = motion_check if motion_check is not None else GridMotionCheck(world)
+        self._exact = WorldMotionCheck(world)
         self.clock = clock
         self.speed_m_s = cruise_speed_m_s(model, settings)
         self.state = NavigatorState()
+
+    @classmethod
+    def from_scenario(cls, scenario, world, uav_index: int, rng: np.random.Generator, *,
+                      config: NavigatorConfig = NavigatorConfig(),
+                      motion_check: MotionCheck | None = None,
+                      clock: Callable[[], float] = time.perf_counter) -> "Navigator":
+        """The navigator of `scenario.uavs[uav_index]` with the scenario's planner settings."""
+        spec = scenario.uavs[uav_index]
+        model = VehicleModel(max_speed_m_s=spec.max_speed_m_s,
+                             max_yaw_rate_rad_s=spec.max_yaw_rate_rad_s,
+                             battery_capacity_j=spec.battery_capacity_j, power=spec.power,
+                             solar=spec.solar)
+        return cls(spec.id, world, model, spec.footprint_radius_m, scenario.planner, rng,
+                   config=config, motion_check=motion_check, clock=clock)
 
     # --- public ---------------------------------------------------------------------------
     @property
@@ -252,9 +268,17 @@ class Navigator:
                        checked_at_s=t_s, stats=stats)
 
     def _plan(self, own: VehicleState, trajectory: Trajectory) -> InterceptPlan:
-        return plan_intercept(own, trajectory, self.world, self.model, self.radius_m,
+        plan = plan_intercept(own, trajectory, self.world, self.model, self.radius_m,
                               self.settings, self.rng, is_valid=self.check, clock=self.clock,
                               speed_m_s=self.speed_m_s)
+        if plan.status is PlanStatus.START_INVALID and not isinstance(self.check,
+                                                                      WorldMotionCheck):
+            # A fast check is conservative: a start inside its margin (e.g. a scenario start
+            # close to a wall) may still be legal. The exact check decides then.
+            plan = plan_intercept(own, trajectory, self.world, self.model, self.radius_m,
+                                  self.settings, self.rng, is_valid=self._exact,
+                                  clock=self.clock, speed_m_s=self.speed_m_s)
+        return plan
 
     def _replan(self, st: NavigatorState, t_s: float, own: VehicleState,
                 by_id: Mapping[int, TargetView], why: str,
