@@ -20,13 +20,14 @@ SHADOW_SAMPLES = 25                 # instants at which a moving sun's shadow sh
 
 @dataclass(frozen=True)
 class UavEnergy:
-    """Eq. 15 for one UAV. The propulsion power is the least one reachable within |v| <= V_max
-    (P is unimodal, so it is P(min(v_opt, V_max))); with the defaults v_opt = 10.21 m/s."""
+    """Eq. 15 for one UAV, charged at the planner's cruise speed: with `speed_policy: v_opt` the
+    least power reachable within |v| <= V_max (P is unimodal, so P(min(v_opt, V_max)); with the
+    defaults v_opt = 10.21 m/s), with `v_max` P(V_max)."""
 
     uav_id: int
     v_opt_m_s: float
     p_opt_w: float
-    cruise_speed_m_s: float         # min(v_opt, V_max)
+    cruise_speed_m_s: float         # min(v_opt, V_max), or V_max with speed_policy v_max
     cruise_power_w: float           # P(cruise speed): what eq. 15 charges for T seconds
     hover_power_w: float
     initial_energy_j: float
@@ -97,7 +98,12 @@ def best_case_harvest_j(uav: UavSpec, scenario: Scenario) -> float:
 
 def uav_energy(uav: UavSpec, scenario: Scenario) -> UavEnergy:
     v_opt, p_opt = uav.power.optimal()
-    cruise = min(v_opt, uav.max_speed_m_s)
+    # The speed the planner flies at (autonomy.rrt.cruise_speed_m_s): the paper's v_opt rule,
+    # capped by V_max, or V_max itself.
+    if scenario.planner.speed_policy == "v_max":
+        cruise = uav.max_speed_m_s
+    else:
+        cruise = min(v_opt, uav.max_speed_m_s)
     cruise_w = uav.power.power_w(cruise)
     harvest = best_case_harvest_j(uav, scenario)
     margin = mission_margin_j(uav.start_energy_j, harvest, scenario.duration_s, cruise_w)
@@ -149,7 +155,7 @@ def render_text(r: CheckReport) -> str:
         lines.append(
             f"  UAV {u.uav_id}: v_opt {u.v_opt_m_s:.2f} m/s, P_opt {u.p_opt_w:.1f} W"
             + ("" if u.cruise_speed_m_s == u.v_opt_m_s else
-               f" (V_max caps it: P({u.cruise_speed_m_s:g} m/s) = {u.cruise_power_w:.1f} W)")
+               f"; cruise at {u.cruise_speed_m_s:g} m/s: P = {u.cruise_power_w:.1f} W")
             + f", hover {u.hover_power_w:.1f} W")
         lines.append(
             f"    eq. 15: initial {u.initial_energy_j / 1000.0:.1f} kJ + best-case harvest "

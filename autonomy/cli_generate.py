@@ -98,6 +98,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--battery-wh", type=float, default=d.battery_capacity_j / 3600.0,
                         metavar="WH", help="battery capacity Q_max (default "
                                            f"{d.battery_capacity_j / 3600.0:g} Wh)")
+    parser.add_argument("--speed-policy", choices=("v_opt", "v_max"),
+                        default=d.planner.speed_policy,
+                        help="planner cruise speed: the paper's v_opt (capped by V_max) or V_max "
+                             f"(default {d.planner.speed_policy})")
     parser.add_argument("--sun", type=_pair, default=(d.sun_azimuth_deg, d.sun_elevation_deg),
                         metavar="AZ,EL", help="fixed sun: compass azimuth and elevation, deg "
                                               f"(default {d.sun_azimuth_deg:g},{d.sun_elevation_deg:g})")
@@ -116,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
         duration_s=args.duration, footprint_radius_m=args.radius,
         uav_max_speed_m_s=args.vmax, uav_max_yaw_rate_rad_s=args.omega_max,
         battery_capacity_j=args.battery_wh * 3600.0, sun_azimuth_deg=args.sun[0] % 360.0,
-        sun_elevation_deg=args.sun[1], seed=args.seed)
+        sun_elevation_deg=args.sun[1], seed=args.seed,
+        planner=replace(_DEFAULTS.planner, speed_policy=args.speed_policy))
     return main(GenerateConfig(params, args.seed, args.out, _command_line(args)))
 
 
@@ -134,6 +139,7 @@ def _command_line(args: argparse.Namespace) -> str:
              "--altitude", num(args.altitude), "--duration", num(args.duration),
              "--radius", num(args.radius), "--vmax", num(args.vmax),
              "--omega-max", num(args.omega_max), "--battery-wh", num(args.battery_wh),
+             "--speed-policy", args.speed_policy,
              "--sun", ",".join(map(num, args.sun))]
     if args.name:
         parts += ["--name", args.name]

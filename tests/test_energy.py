@@ -12,7 +12,9 @@ from hypothesis import strategies as st
 
 from autonomy.check import best_case_harvest_j, uav_energy
 from autonomy.energy import PowerModel, SolarPanel, charge, mission_margin_j
-from autonomy.scenario import Area, GeoOrigin, Pose, Scenario, SunSpec, SunState, UavSpec
+from autonomy.scenario import (
+    Area, GeoOrigin, PlannerSettings, Pose, Scenario, SunSpec, SunState, UavSpec,
+)
 from autonomy.sun import sun_at
 
 
@@ -85,6 +87,11 @@ def test_check_energy_for_fixed_sun_is_analytic():
     assert not uav_energy(small, _scenario(s.sun, small)).feasible
     fast = replace(uav, max_speed_m_s=15.0)
     assert uav_energy(fast, _scenario(s.sun, fast)).cruise_speed_m_s == pytest.approx(10.21, abs=0.01)
+    # With the planner flying at V_max, eq. 15 is charged at P(V_max).
+    flat_out = replace(_scenario(s.sun, fast), planner=PlannerSettings(speed_policy="v_max"))
+    e15 = uav_energy(fast, flat_out)
+    assert e15.cruise_speed_m_s == 15.0
+    assert e15.consumption_j == pytest.approx(500.0 * PowerModel().power_w(15.0))
 
 
 def test_initial_energy_below_capacity_is_used():
