@@ -163,6 +163,7 @@ def main(config: GenerateConfig) -> int:
               f"streets {p.street_width_m:g} m, {len(scenario.buildings)} buildings "
               f"{p.min_height_m:g}-{p.max_height_m:g} m, {len(scenario.targets)} targets at "
               f"{p.min_speed_m_s:g}-{p.max_speed_m_s:g} m/s, {len(scenario.uavs)} UAV(s).",
+              "Local east/north metres around origin; target waypoints are [t_s, east_m, north_m]. "
               "Format: docs/scenario.md."]
     text = scenario_yaml(scenario, header)
     if config.out_path is None:
