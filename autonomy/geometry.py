@@ -28,7 +28,7 @@ from functools import cached_property
 
 import numpy as np
 import shapely
-from shapely.geometry import Polygon
+from shapely.geometry import LineString, Point, Polygon
 
 # Below this distance (metres) between an edge's endpoint and a segment's line (or the other
 # way round) the fast float test is not trusted and GEOS decides. Far above float rounding at
@@ -42,6 +42,10 @@ _CHOP_MIN_EDGES = 32
 _EDGES_PER_CELL = 8.0
 _MAX_CELLS = 1 << 20
 _CELL_SCALE = 1.0
+# Up to this many segments per call take the plain-Python path (one GEOS predicate per nearby
+# building), unless a segment's box spans more than _SMALL_MAX_CELLS grid cells.
+_SMALL_BATCH = 6
+_SMALL_MAX_CELLS = 16
 
 _INTERIORS_MEET = "T********"  # DE-9IM: the interiors of the two geometries intersect
 
@@ -245,6 +249,9 @@ class PrismSet:
         out = np.zeros(n, dtype=bool)
         if n == 0 or len(self.polygons) == 0:
             return out
+        if n <= _SMALL_BATCH:
+            return np.array([self._one_blocked(*p[i].tolist(), *q[i].tolist())
+                             for i in range(n)], dtype=bool)
         finite = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1)
         if not finite.all():
             out[~finite] = True
@@ -256,8 +263,13 @@ class PrismSet:
         if not finite.all():
             ok = finite[seg]
             seg, piece = seg[ok], piece[ok]
+        return self._clip_and_test(out, seg, piece, p, q)
+
+    def _clip_and_test(self, out, seg, piece, p, q) -> np.ndarray:
         if len(seg) == 0:
             return out
+        px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+        qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
         # Height clip, per pair: parameter range [lo, hi] of s (p + s (q - p)) with z in [0, h].
         h = self.heights_m[self.parent[piece]]
         z0, z1 = pz[seg], qz[seg]
@@ -283,6 +295,9 @@ class PrismSet:
         out = np.zeros(n, dtype=bool)
         if n == 0 or len(self.polygons) == 0:
             return out
+        if n <= _SMALL_BATCH:
+            return np.array([self._one_blocked(*a_xy[i].tolist(), 0.0, *b_xy[i].tolist(), 0.0)
+                             for i in range(n)], dtype=bool)
         finite = np.isfinite(a_xy).all(axis=1) & np.isfinite(b_xy).all(axis=1)
         if not finite.all():
             out[~finite] = True
@@ -297,6 +312,63 @@ class PrismSet:
         a, b = a_xy[seg], b_xy[seg]
         keep = np.ones(len(seg), dtype=bool)
         return self._blocked_pairs(out, seg, piece, keep, a[:, 0], a[:, 1], b[:, 0], b[:, 1])
+
+    def _one_blocked(self, px: float, py: float, pz: float,
+                     qx: float, qy: float, qz: float) -> bool:
+        """One segment, in plain Python over the few nearby parents with GEOS's prepared
+        predicates: a batch of a handful would spend more on numpy's per-call overhead."""
+        if not all(map(math.isfinite, (px, py, pz, qx, qy, qz))):
+            return True
+        c = self.cell_m
+        ix0 = max(0, math.floor((min(px, qx) - CONTACT_TOL_M - self.grid_x0_m) / c))
+        ix1 = min(self.nx - 1, math.floor((max(px, qx) + CONTACT_TOL_M - self.grid_x0_m) / c))
+        iy0 = max(0, math.floor((min(py, qy) - CONTACT_TOL_M - self.grid_y0_m) / c))
+        iy1 = min(self.ny - 1, math.floor((max(py, qy) + CONTACT_TOL_M - self.grid_y0_m) / c))
+        if ix1 < ix0 or iy1 < iy0:
+            return False
+        if (ix1 - ix0 + 1) * (iy1 - iy0 + 1) > _SMALL_MAX_CELLS:
+            p = np.array([[px, py, pz]])
+            q = np.array([[qx, qy, qz]])
+            out = np.zeros(1, dtype=bool)
+            seg, piece = self._candidates(p[:, 0], p[:, 1], q[:, 0], q[:, 1])
+            return bool(self._clip_and_test(out, seg, piece, p, q)[0])
+        parents = set()
+        for iy in range(iy0, iy1 + 1):
+            row = iy * self.nx
+            lo, hi = self.cell_start[row + ix0], self.cell_start[row + ix1 + 1]
+            parents.update(self.parent[self.cell_items[lo:hi]].tolist())
+        dz = qz - pz
+        for k in sorted(parents):
+            h = self._heights[k]
+            if abs(dz) < 1e-12:
+                if not 0.0 <= pz < h:
+                    continue
+                lo_s, hi_s = 0.0, 1.0
+            else:
+                s_top, s_gnd = (h - pz) / dz, -pz / dz
+                lo_s = max(0.0, s_gnd if dz > 0 else s_top)
+                hi_s = min(1.0, s_top if dz > 0 else s_gnd)
+                if not hi_s > lo_s:
+                    continue
+            ax, ay = px + lo_s * (qx - px), py + lo_s * (qy - py)
+            bx, by = px + hi_s * (qx - px), py + hi_s * (qy - py)
+            b = self._parent_bounds[k]
+            if max(ax, bx) < b[0] or min(ax, bx) > b[2] or max(ay, by) < b[1] \
+                    or min(ay, by) > b[3]:
+                continue
+            poly = self.polygons[k]
+            geom = Point(ax, ay) if (ax == bx and ay == by) else LineString([(ax, ay), (bx, by)])
+            if poly.intersects(geom) and not poly.touches(geom):
+                return True
+        return False
+
+    @cached_property
+    def _heights(self) -> list[float]:
+        return self.heights_m.tolist()
+
+    @cached_property
+    def _parent_bounds(self) -> list[tuple[float, float, float, float]]:
+        return [p.bounds for p in self.polygons]
 
     def _blocked_pairs(self, out, seg, piece, keep, ax, ay, bx, by) -> np.ndarray:
         """Mark out[seg] for the (segment, piece) pairs whose 2D segment ab meets the piece's

@@ -36,6 +36,15 @@ def seg3(a, b):
     return np.array([a], dtype=float), np.array([b], dtype=float)
 
 
+def los_both(w, a, b):
+    """LoS of one segment by the one-at-a-time path and inside a large (vectorised) batch."""
+    p, q = seg3(a, b)
+    single = bool(w.los(p, q)[0])
+    batched = w.los(np.repeat(p, 20, axis=0), np.repeat(q, 20, axis=0))
+    assert (batched == single).all()
+    return single
+
+
 # --- line of sight (eq. 9) -----------------------------------------------------------------
 @pytest.fixture
 def block():
@@ -43,22 +52,22 @@ def block():
 
 
 def test_los_blocked_and_unblocked(block):
-    assert not block.los(*seg3((-5, 5, 5), (15, 5, 5)))[0]
-    assert block.los(*seg3((-5, 15, 5), (15, 15, 5)))[0]
+    assert not los_both(block, (-5, 5, 5), (15, 5, 5))
+    assert los_both(block, (-5, 15, 5), (15, 15, 5))
     # Above the roof is clear; exactly at roof height it only skims the roof.
-    assert block.los(*seg3((-5, 5, 60), (15, 5, 60)))[0]
-    assert block.los(*seg3((-5, 5, 50), (15, 5, 50)))[0]
-    assert not block.los(*seg3((-5, 5, 49.9), (15, 5, 49.9)))[0]
+    assert los_both(block, (-5, 5, 60), (15, 5, 60))
+    assert los_both(block, (-5, 5, 50), (15, 5, 50))
+    assert not los_both(block, (-5, 5, 49.9), (15, 5, 49.9))
 
 
 def test_grazing_a_vertex_or_a_wall_does_not_block(block):
-    assert block.los(*seg3((-5, 5, 5), (5, -5, 5)))[0]        # touches corner (0, 0) only
-    assert block.los(*seg3((-5, 0, 5), (15, 0, 5)))[0]        # runs along the south wall
-    assert block.los(*seg3((0, -5, 5), (0, 15, 5)))[0]        # along the west wall
+    assert los_both(block, (-5, 5, 5), (5, -5, 5))        # touches corner (0, 0) only
+    assert los_both(block, (-5, 0, 5), (15, 0, 5))        # runs along the south wall
+    assert los_both(block, (0, -5, 5), (0, 15, 5))        # along the west wall
     # ... but corner to corner through the inside blocks, though it crosses no edge properly.
-    assert not block.los(*seg3((-5, -5, 5), (15, 15, 5)))[0]
+    assert not los_both(block, (-5, -5, 5), (15, 15, 5))
     # Nudged into the corner by a millimetre: a real cut.
-    assert not block.los(*seg3((-5, 5.001, 5), (5.001, -5, 5)))[0]
+    assert not los_both(block, (-5, 5.001, 5), (5.001, -5, 5))
 
 
 def test_camera_passes_above_a_low_building():
@@ -93,8 +102,8 @@ def test_line_through_a_courtyard_is_not_blocked():
     assert w.camera_los([[20.0, 20.0]], [[25.0, 22.0]])[0]     # from above into the yard
     assert not w.camera_los([[-30.0, 20.0]], [[20.0, 20.0]])[0]  # through the wing
     # A level line across the yard only, and one crossing a wing.
-    assert w.los(*seg3((12, 20, 10), (28, 20, 10)))[0]
-    assert not w.los(*seg3((12, 20, 10), (35, 20, 10)))[0]
+    assert los_both(w, (12, 20, 10), (28, 20, 10))
+    assert not los_both(w, (12, 20, 10), (35, 20, 10))
     # Inside tests see the hole too.
     assert w.inside_building([[5, 5, 10], [20, 20, 10], [5, 5, 100], [5, 5, 101]]).tolist() \
         == [True, False, True, False]
@@ -219,12 +228,21 @@ def brute_depth(w: World, p, q):
     return deepest, nearest
 
 
-def check_against_brute(w, p, q, fast_clear):
+def check_against_brute(w, p, q, *fast_clear):
     deepest, nearest = brute_depth(w, p, q)
-    if deepest >= CLEAR_MARGIN_M:
-        assert not fast_clear, f"sampler went {deepest:.3f} m inside, fast test says clear"
-    elif nearest >= CLEAR_MARGIN_M:
-        assert fast_clear, f"sampler stayed {nearest:.3f} m clear, fast test says blocked"
+    for clear in fast_clear:
+        if deepest >= CLEAR_MARGIN_M:
+            assert not clear, f"sampler went {deepest:.3f} m inside, fast test says clear"
+        elif nearest >= CLEAR_MARGIN_M:
+            assert clear, f"sampler stayed {nearest:.3f} m clear, fast test says blocked"
+
+
+def both_paths(fn, a, b):
+    """The batched (vectorised) answer and the one-at-a-time (small-batch) answer."""
+    n = len(a)
+    batched = fn(np.tile(a, (8, 1)), np.tile(b, (8, 1)))[:n]
+    single = np.array([fn(a[i:i + 1], b[i:i + 1])[0] for i in range(n)])
+    return batched, single
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -233,9 +251,10 @@ def test_camera_los_matches_brute_force(buildings, pairs):
     w = world(buildings)
     air = np.array([[a, b] for a, b, _, _ in pairs])
     ground = np.array([[c, d] for _, _, c, d in pairs])
-    fast = w.camera_los(air, ground)
+    batched, single = both_paths(w.camera_los, air, ground)
     for i in range(len(pairs)):
-        check_against_brute(w, np.array([*air[i], Z]), np.array([*ground[i], 0.0]), fast[i])
+        check_against_brute(w, np.array([*air[i], Z]), np.array([*ground[i], 0.0]),
+                            batched[i], single[i])
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -245,9 +264,9 @@ def test_los_3d_matches_brute_force(buildings, segs):
     w = world(buildings)
     p = np.array([s[:3] for s in segs])
     q = np.array([s[3:] for s in segs])
-    fast = w.los(p, q)
+    batched, single = both_paths(w.los, p, q)
     for i in range(len(segs)):
-        check_against_brute(w, p[i], q[i], fast[i])
+        check_against_brute(w, p[i], q[i], batched[i], single[i])
 
 
 def brute_2d(geom, a, b):
@@ -260,12 +279,13 @@ def brute_2d(geom, a, b):
     return deepest, nearest
 
 
-def check_2d(geom, a, b, fast_free):
+def check_2d(geom, a, b, *fast_free):
     deepest, nearest = brute_2d(geom, a, b)
-    if deepest >= CLEAR_MARGIN_M:
-        assert not fast_free
-    elif nearest >= CLEAR_MARGIN_M:
-        assert fast_free
+    for free in fast_free:
+        if deepest >= CLEAR_MARGIN_M:
+            assert not free
+        elif nearest >= CLEAR_MARGIN_M:
+            assert free
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -275,9 +295,9 @@ def test_obstacle_free_matches_brute_force(buildings, safety_m, segs):
     w = world(buildings, safety_m=safety_m)
     a = np.array([s[:2] for s in segs])
     b = np.array([s[2:] for s in segs])
-    fast = w.obstacle_free(a, b)
+    batched, single = both_paths(w.obstacle_free, a, b)
     for i in range(len(segs)):
-        check_2d(w.obstacles, a[i], b[i], fast[i])
+        check_2d(w.obstacles, a[i], b[i], batched[i], single[i])
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -287,9 +307,9 @@ def test_shadows_match_brute_force_sun_rays(buildings, az_deg, el_deg, segs):
     w = world(buildings, sun_spec=sun(az_deg, el_deg))
     a = np.array([s[:2] for s in segs])
     b = np.array([s[2:] for s in segs])
-    fast = w.segments_sunlit(a, b)
+    batched, single = both_paths(w.segments_sunlit, a, b)
     for i in range(len(segs)):
-        check_2d(w.shadows(), a[i], b[i], fast[i])
+        check_2d(w.shadows(), a[i], b[i], batched[i], single[i])
     # The shadow region itself, point by point, against rays toward the sun (eq. 9).
     e, n, u = w.sun_state(0.0).toward_sun_enu
     lit = w.sunlit(a)
@@ -325,7 +345,7 @@ def test_exact_contacts_on_a_many_edged_footprint():
     assert len(pieces.box) > 1, "expected the footprint to be cut into pieces"
     xs = np.unique(np.round(pieces.box[:, [0, 2]].ravel(), 9))
     cut = float(xs[len(xs) // 2])
-    assert w.los(*seg3((cut, -10, 5), (cut, 10, 5))).tolist() == [False]
+    assert not los_both(w, (cut, -10, 5), (cut, 10, 5))
     vx, vy = disc.exterior.coords[0]
     tangent = np.array([-vy, vx]) / math.hypot(vx, vy)
     a = np.array([vx, vy]) - 30 * tangent
