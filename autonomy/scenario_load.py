@@ -55,7 +55,7 @@ PLANNER_BOUNDS: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "energy_reserve_j": (0.0, 1e9, False, False),
 }
 
-MAX_AREA_SIDE_M = 50_000.0      # beyond this the local tangent-plane frame is too coarse
+MAX_AREA_COORD_M = 50_000.0     # |corner| bound: farther, the flat local frame is too coarse
 MAX_DURATION_S = 7 * 86400.0
 MAX_SUN_UPDATES = 100_000       # each is a solar-position and a shadow computation
 
@@ -309,7 +309,7 @@ def _origin(ctx: _Ctx, value: Any) -> GeoOrigin:
 def _area(ctx: _Ctx, value: Any) -> Area:
     keys = ("east_min_m", "east_max_m", "north_min_m", "north_max_m")
     m = _mapping(ctx, value, "area", keys, keys)
-    lim = MAX_AREA_SIDE_M
+    lim = MAX_AREA_COORD_M
     e0, e1, n0, n1 = (_number(ctx, m, k, "area", lo=-lim, hi=lim) for k in keys)
     if e1 <= e0:
         raise ctx.error("area.east_max_m", f"must be greater than east_min_m ({e0:g})")
