@@ -25,7 +25,7 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from autonomy.coverage import Visit, max_gap_with_ends_s, merge_visits, revisit_time
-from autonomy.rundir import TargetSample, UavSample, VisitRecord
+from autonomy.rundir import EventRecord, TargetSample, UavSample, VisitRecord
 from autonomy.scenario import Scenario, UavSpec
 from autonomy.trajectory import Trajectory
 from autonomy.vehicle import UnicycleCommand, VehicleModel, VehicleState, step
@@ -67,10 +67,25 @@ class PlannerStats:
     failed_decisions: int = 0                   # decisions where no candidate had a plan
 
 
+@dataclass(frozen=True)
+class PilotEvent:
+    """Something a pilot decided, for the run's events.csv."""
+
+    kind: str
+    target: int | None = None
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class PilotOutput:
+    command: UnicycleCommand
+    events: tuple[PilotEvent, ...] = ()
+
+
 class Pilot(Protocol):
     """The per-UAV decision logic the simulator drives."""
 
-    def update(self, view: FleetView) -> UnicycleCommand: ...
+    def update(self, view: FleetView) -> PilotOutput: ...
 
     @property
     def claim(self) -> int | None: ...
@@ -89,6 +104,8 @@ class Recorder(Protocol):
     def target_sample(self, target_id: int, s: TargetSample) -> None: ...
 
     def visit(self, v: VisitRecord) -> None: ...
+
+    def event(self, e: EventRecord) -> None: ...
 
 
 # --- results -----------------------------------------------------------------------------------
@@ -234,9 +251,14 @@ def simulate(scenario: Scenario, pilot_factory: PilotFactory, *, seed: int,
         visits_now = tuple(last_visit)
         all_states = tuple(states)
         where = tuple((float(x), float(y)) for x, y in target_xy[k])
-        commands = [pilot.update(FleetView(t_s, i, all_states, where, visits_now, shared,
-                                           tuple(bool(c) for c in cov[i]), claims))
-                    for i, pilot in enumerate(pilots)]
+        outputs = [pilot.update(FleetView(t_s, i, all_states, where, visits_now, shared,
+                                          tuple(bool(c) for c in cov[i]), claims))
+                   for i, pilot in enumerate(pilots)]
+        commands = [o.command for o in outputs]
+        if recorder is not None:
+            for spec, o in zip(uav_specs, outputs):
+                for e in o.events:
+                    recorder.event(EventRecord(t_s, spec.id, e.kind, e.target, e.detail))
         states = [step(s, c, dt_s, m, world) for s, c, m in zip(states, commands, models)]
 
     if recorder is not None:
@@ -404,7 +426,7 @@ class NavigatorPilot:
         return PlannerStats(s.plans, s.failures, s.nodes, s.plan_times_s, s.decision_times_s,
                             s.failed_decisions)
 
-    def update(self, view: FleetView) -> UnicycleCommand:
+    def update(self, view: FleetView) -> PilotOutput:
         from autonomy.navigator import FleetView as NavFleetView
         from autonomy.navigator import PeerView, TargetView
 
@@ -417,7 +439,8 @@ class NavigatorPilot:
                    for tr, (x, y) in zip(self.trajectories, view.target_xy)]
         out = self.navigator.update(view.t_s, view.states[self.index], NavFleetView(peers, seen),
                                     targets)
-        return out.command
+        return PilotOutput(out.command, tuple(PilotEvent(e.kind.value, e.target_id, e.detail)
+                                              for e in out.events))
 
 
 def navigator_pilot(scenario: Scenario, world: World, trajectories: tuple[Trajectory, ...],

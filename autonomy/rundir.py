@@ -26,10 +26,12 @@ UAV_COLUMNS = ("t_s", "x_m", "y_m", "z_m", "heading_rad", "v_m_s", "omega_rad_s"
                "solar_w", "sunlit")
 TARGET_COLUMNS = ("t_s", "x_m", "y_m")
 VISIT_COLUMNS = ("t_s", "target", "uav", "end_s")
+EVENT_COLUMNS = ("t_s", "uav", "kind", "target", "detail")
 
 SCENARIO_FILE = "scenario.json"
 REPORT_FILE = "report.json"
 VISITS_FILE = "visits.csv"
+EVENTS_FILE = "events.csv"
 TRACKS_DIR = "tracks"
 PLOTS_DIR = "plots"
 
@@ -72,6 +74,18 @@ class VisitRecord:
     end_s: float
 
 
+@dataclass(frozen=True)
+class EventRecord:
+    """A decision of a UAV's navigator: `kind` is a short word (chose, replanned, surveyed,
+    plan_failed, avoid_started, avoid_ended); `target` is None when there is none."""
+
+    t_s: float
+    uav: int
+    kind: str
+    target: int | None = None
+    detail: str = ""
+
+
 def uav_track_path(run_dir: Path, uav_id: int) -> Path:
     return run_dir / TRACKS_DIR / f"uav-{uav_id}.csv"
 
@@ -80,7 +94,11 @@ def target_track_path(run_dir: Path, target_id: int) -> Path:
     return run_dir / TRACKS_DIR / f"target-{target_id}.csv"
 
 
-def _fmt(value: float | int | bool) -> str:
+def _fmt(value: float | int | bool | str | None) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, str):
+        return value
     if isinstance(value, bool):
         return "1" if value else "0"
     if isinstance(value, int):
@@ -112,12 +130,13 @@ class _CsvAppender:
     def __init__(self, path: Path, columns: tuple[str, ...]):
         self.path = path
         self._fh: IO[str] = open(path, "w", encoding="utf-8", newline="")
+        # Minimal quoting: only free-text fields (event details) ever contain commas.
         self._writer = csv.writer(self._fh, lineterminator="\n")
         self._writer.writerow(columns)
         self._fh.flush()
         self._pending = 0
 
-    def row(self, values: Iterable[float | int | bool]) -> None:
+    def row(self, values: Iterable[float | int | bool | str | None]) -> None:
         self._writer.writerow([_fmt(v) for v in values])
         self._pending += 1
         if self._pending >= _FLUSH_EVERY_ROWS:
@@ -152,6 +171,7 @@ class RunWriter:
         self._target = {int(j): _CsvAppender(target_track_path(self.out_dir, int(j)),
                                              TARGET_COLUMNS) for j in target_ids}
         self._visits = _CsvAppender(self.out_dir / VISITS_FILE, VISIT_COLUMNS)
+        self._events = _CsvAppender(self.out_dir / EVENTS_FILE, EVENT_COLUMNS)
         self.finished = False
 
     def uav_sample(self, uav_id: int, s: UavSample) -> None:
@@ -163,6 +183,9 @@ class RunWriter:
 
     def visit(self, v: VisitRecord) -> None:
         self._visits.row((v.t_s, v.target, v.uav, v.end_s))
+
+    def event(self, e: EventRecord) -> None:
+        self._events.row((e.t_s, e.uav, e.kind, e.target, e.detail))
 
     @property
     def plots_dir(self) -> Path:
@@ -187,7 +210,7 @@ class RunWriter:
             f.close()
 
     def _all(self) -> list[_CsvAppender]:
-        return [*self._uav.values(), *self._target.values(), self._visits]
+        return [*self._uav.values(), *self._target.values(), self._visits, self._events]
 
     def __enter__(self) -> "RunWriter":
         return self
@@ -218,7 +241,7 @@ def _prepare_dir(out_dir: Path) -> None:
 # --- reading back (tests, evaluate, plots of a finished run) -----------------------------------
 
 def read_csv(path: Path) -> dict[str, list[float]]:
-    """A run-directory CSV as columns of floats."""
+    """A numeric run-directory CSV (tracks, visits) as columns of floats."""
     with open(path, encoding="utf-8", newline="") as fh:
         reader = csv.reader(fh)
         header = next(reader)
@@ -227,6 +250,13 @@ def read_csv(path: Path) -> dict[str, list[float]]:
             for name, value in zip(header, row):
                 cols[name].append(float(value))
     return cols
+
+
+def read_events(run_dir: Path) -> list[EventRecord]:
+    with open(Path(run_dir) / EVENTS_FILE, encoding="utf-8", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    return [EventRecord(float(r["t_s"]), int(r["uav"]), r["kind"],
+                        int(r["target"]) if r["target"] else None, r["detail"]) for r in rows]
 
 
 def read_visits(run_dir: Path) -> list[VisitRecord]:

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from autonomy.mission import FleetView, PlannerStats
+from autonomy.mission import FleetView, PilotEvent, PilotOutput, PlannerStats
 from autonomy.scenario import (Area, Building, GeoOrigin, Pose, Scenario, SunSpec, SunState,
                                TargetSpec, UavSpec, Waypoint)
 from autonomy.vehicle import UnicycleCommand, wrap_angle
@@ -52,19 +52,22 @@ class ChasePilot:
         return PlannerStats(self.plans, 0, self.plans, tuple(0.001 * (k + 1)
                                                              for k in range(self.plans)))
 
-    def update(self, view: FleetView) -> UnicycleCommand:
+    def update(self, view: FleetView) -> PilotOutput:
         me = view.states[self.index]
+        events = ()
         if self._claim is None or view.covered_by_me[self._claim]:
             taken = {c for i, c in enumerate(view.claims) if i != self.index and c is not None}
             free = [j for j, tr in enumerate(self.trajectories)
                     if tr.target_id not in taken and not view.covered_by_me[j]]
             self._claim = int(self.rng.choice(free)) if free else None
             self.plans += 1
+            events = (PilotEvent("chose", self.claim, "random, pursuit"),)
         if self._claim is None:
-            return UnicycleCommand(5.0, 0.5)
+            return PilotOutput(UnicycleCommand(5.0, 0.5), events)
         x, y = view.target_xy[self._claim]
         error = wrap_angle(math.atan2(y - me.north_m, x - me.east_m) - me.heading_rad)
-        return UnicycleCommand(float(self.rng.uniform(8.0, 10.0)), 2.0 * error)
+        return PilotOutput(UnicycleCommand(float(self.rng.uniform(8.0, 10.0)), 2.0 * error),
+                           events)
 
 
 class StraightPilot:
@@ -78,5 +81,5 @@ class StraightPilot:
     def stats(self) -> PlannerStats:
         return PlannerStats()
 
-    def update(self, view: FleetView) -> UnicycleCommand:
-        return UnicycleCommand(10.0, 0.0)
+    def update(self, view: FleetView) -> PilotOutput:
+        return PilotOutput(UnicycleCommand(10.0, 0.0))

@@ -14,7 +14,8 @@ import pytest
 
 from autonomy.coverage import Visit, merge_visits, revisit_time
 from autonomy.mission import MERGE_GAP_FACTOR, report_dict, simulate
-from autonomy.rundir import RunWriter, read_csv, read_visits, target_track_path, uav_track_path
+from autonomy.rundir import (RunWriter, read_csv, read_events, read_visits, target_track_path,
+                             uav_track_path)
 from autonomy.scenario import Pose
 from autonomy.world import World
 from tests.mission_helpers import ChasePilot, StraightPilot, small_city
@@ -57,6 +58,9 @@ def test_report_keys_and_invariants(chase_run):
                                        - u["energy_used_j"] + 1e-6)
     planner = report["planner"]
     assert planner["plans"] == sum(u["plans"] for u in report["uavs"]) > 0
+    events = read_events(out)
+    for u in report["uavs"]:
+        assert sum(1 for e in events if e.uav == u["id"] and e.kind == "chose") == u["plans"]
     assert planner["plan_time_p50_s"] <= planner["plan_time_p95_s"]
 
 

@@ -13,7 +13,8 @@ import pytest
 
 from autonomy.coverage import merge_visits, revisit_time, Visit
 from autonomy.mission import MERGE_GAP_FACTOR
-from autonomy.rundir import read_csv, read_visits, target_track_path, uav_track_path
+from autonomy.rundir import (read_csv, read_events, read_visits, target_track_path,
+                             uav_track_path)
 from autonomy.scenario_load import load_scenario, scenario_from_dict, scenario_to_dict
 from autonomy.world import World
 
@@ -60,6 +61,10 @@ def test_cli_writes_a_complete_run_directory(cli_run, short_scenario):
         assert u["min_battery_j"] > 0.0
     assert report["planner"]["plans"] >= 1
     assert 0.0 <= report["planner"]["failure_rate"] <= 1.0
+    events = read_events(out)
+    chosen = [e for e in events if e.kind == "chose"]
+    assert chosen and all(e.target in {t.id for t in scenario.targets} for e in chosen)
+    assert {e.uav for e in chosen} <= {u.id for u in scenario.uavs}
     for name in report["plots"]:
         png = (out / name).read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000

@@ -9,9 +9,9 @@ import pytest
 
 from autonomy.errors import UserError
 from autonomy.rundir import (REPORT_FILE, SCENARIO_FILE, TARGET_COLUMNS, UAV_COLUMNS,
-                             VISIT_COLUMNS, RunWriter, TargetSample, UavSample, VisitRecord,
-                             read_csv, read_visits, target_track_path, uav_track_path,
-                             write_json_atomic)
+                             VISIT_COLUMNS, EventRecord, RunWriter, TargetSample, UavSample,
+                             VisitRecord, read_csv, read_events, read_visits, target_track_path,
+                             uav_track_path, write_json_atomic)
 
 
 def _sample(t: float) -> UavSample:
@@ -26,6 +26,8 @@ def _write_some(out, n: int = 5) -> RunWriter:
         w.uav_sample(7, _sample(t + 100))
         w.target_sample(1, TargetSample(t, 10.0 + t, 20.0))
     w.visit(VisitRecord(0.5, 1, 7, 1.0))
+    w.event(EventRecord(0.0, 3, "chose", 1, "L=412 m, gamma=0.0"))
+    w.event(EventRecord(1.0, 7, "plan_failed", None, 'no "plan"'))
     return w
 
 
@@ -47,6 +49,8 @@ def test_layout_headers_and_round_trip(tmp_path):
     header = (out / "visits.csv").read_text().splitlines()[0].split(",")
     assert tuple(header) == VISIT_COLUMNS and header[:3] == ["t_s", "target", "uav"]
     assert read_visits(out) == [VisitRecord(0.5, 1, 7, 1.0)]
+    assert read_events(out) == [EventRecord(0.0, 3, "chose", 1, "L=412 m, gamma=0.0"),
+                                EventRecord(1.0, 7, "plan_failed", None, 'no "plan"')]
     assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
 
 
