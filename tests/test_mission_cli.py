@@ -34,6 +34,9 @@ def short_scenario(tmp_path_factory) -> Path:
     data = scenario_to_dict(load_scenario(REFERENCE_2UAV))
     data["duration_s"] = 200.0
     data["name"] = "reference-2uav-200s"
+    # Only the planner's wall-clock deadline depends on the machine's load; with a generous one
+    # the node budget alone bounds each plan and the run is a pure function of the seed.
+    data["planner"]["deadline_s"] = 30.0
     data.pop("source_file", None)
     path = tmp_path_factory.mktemp("scn") / "short.yaml"
     path.write_text(json.dumps(data))
