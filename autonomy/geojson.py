@@ -27,6 +27,8 @@ from autonomy.scenario import Building, GeoOrigin
 DEFAULT_HEIGHT_M = 10.0          # about a three-storey building, when nothing is tagged
 DEFAULT_LEVEL_HEIGHT_M = 3.0     # a typical storey (floor to floor)
 FEET_M = 0.3048
+MAX_HEIGHT_M = 1000.0            # the scenario format's bound; taller is a tagging error
+MAX_LEVELS = 300
 MAX_DISTANCE_M = 20_000.0        # the flat local frame's error is ~30 m there; beyond, refuse
 
 WGS84_A_M = 6_378_137.0
@@ -111,7 +113,7 @@ def parse_height_m(value: Any) -> float | None:
             h *= FEET_M
     else:
         return None
-    return h if math.isfinite(h) and h > 0.0 else None
+    return h if math.isfinite(h) and 0.0 < h <= MAX_HEIGHT_M else None
 
 
 def parse_levels(value: Any) -> float | None:
@@ -122,7 +124,7 @@ def parse_levels(value: Any) -> float | None:
             value = float(value.strip().replace(",", "."))
         except ValueError:
             return None
-    if isinstance(value, (int, float)) and math.isfinite(value) and value > 0:
+    if isinstance(value, (int, float)) and math.isfinite(value) and 0 < value <= MAX_LEVELS:
         return float(value)
     return None
 

@@ -285,7 +285,9 @@ def _xy(ctx: _Ctx, value: Any, path: str) -> tuple[float, float]:
     pair = _list(ctx, value, path)
     if len(pair) != 2:
         raise ctx.error(path, f"expected [east_m, north_m], got {len(pair)} numbers")
-    return (_number_value(ctx, pair[0], _join(path, 0)), _number_value(ctx, pair[1], _join(path, 1)))
+    lim = 2.0 * MAX_AREA_COORD_M      # buildings may stand outside D (their shadows reach in)
+    return (_number_value(ctx, pair[0], _join(path, 0), lo=-lim, hi=lim),
+            _number_value(ctx, pair[1], _join(path, 1), lo=-lim, hi=lim))
 
 
 def _ring(ctx: _Ctx, value: Any, path: str) -> tuple[tuple[float, float], ...]:

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 import yaml
 
 from autonomy.errors import ScenarioError
@@ -98,7 +100,7 @@ def test_multipolygon_holes_strings_levels_points_and_bad_features(tmp_path):
 @pytest.mark.parametrize("text, metres", [
     ("17.5", 17.5), ("17.5 m", 17.5), ("17.5m", 17.5), ("20 metres", 20.0), ("55 ft", 16.764),
     ("10'", 3.048), (30, 30.0), ("12,5", 12.5), ("-3", None), ("0", None), ("abc", None),
-    (True, None), (None, None), ("1e400", None),
+    (True, None), (None, None), ("1e400", None), (5000, None), (float("nan"), None),
 ])
 def test_height_strings(text, metres):
     got = parse_height_m(text)
@@ -199,3 +201,27 @@ def test_cli_bad_origin_and_broken_file_exit_2(tmp_path):
                               capture_output=True, text=True, timeout=60)
         assert proc.returncode == 2, proc.stderr
         assert "Traceback" not in proc.stderr and proc.stderr.strip()
+
+
+_JSONISH = st.recursive(
+    st.none() | st.booleans() | st.floats(allow_nan=False) | st.integers(-1000, 1000) | st.text(max_size=6),
+    lambda inner: st.lists(inner, max_size=5) | st.dictionaries(st.text(max_size=6), inner, max_size=4),
+    max_leaves=30)
+
+
+@given(geometry=st.one_of(
+    _JSONISH,
+    st.fixed_dictionaries({"type": st.sampled_from(["Polygon", "MultiPolygon", "Point"]),
+                           "coordinates": _JSONISH})),
+    props=st.dictionaries(st.sampled_from(["height", "building:levels", "@id"]), _JSONISH, max_size=3))
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+def test_junk_features_are_skipped_or_refused_never_crash(tmp_path, geometry, props):
+    p = write(tmp_path, [{"type": "Feature", "properties": props, "geometry": geometry}])
+    try:
+        r = import_buildings(p, NYC)
+    except ScenarioError as exc:
+        assert "\n" not in str(exc)
+        return
+    assert r.kept + r.skipped.total >= 1
+    for b in r.buildings:
+        assert 0 < b.height_m <= 1000

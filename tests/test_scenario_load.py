@@ -8,6 +8,8 @@ import math
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 import yaml
 
 from autonomy.errors import ScenarioError
@@ -239,3 +241,40 @@ def test_yaml12_exponent_floats_are_numbers(tmp_path):
     p = tmp_path / "e.yaml"
     p.write_text(text)
     assert load_scenario(p).duration_s == 500.0
+
+
+# --- anything else is a ScenarioError, never another exception --------------------------------
+
+def _paths(node, prefix=()):
+    yield prefix
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _paths(v, prefix + (k,))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _paths(v, prefix + (i,))
+
+
+_JUNK = st.one_of(st.none(), st.booleans(), st.integers(-10**30, 10**30),
+                  st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=8),
+                  st.lists(st.integers(-5, 5), max_size=3), st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+
+
+@given(data=st.data())
+@settings(max_examples=150, deadline=None)
+def test_any_corrupted_field_gives_a_scenario_error_or_a_scenario(data):
+    doc = base_doc()
+    paths = list(_paths(doc))[1:]
+    path = data.draw(st.sampled_from(paths))
+    junk = data.draw(_JUNK)
+    node = doc
+    for key in path[:-1]:
+        node = node[key]
+    if data.draw(st.booleans()) and isinstance(node, dict):
+        del node[path[-1]]
+    else:
+        node[path[-1]] = junk
+    try:
+        scenario_from_dict(doc, file="s.yaml")
+    except ScenarioError as exc:
+        assert str(exc).startswith("s.yaml") and "\n" not in str(exc)
