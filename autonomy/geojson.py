@@ -203,6 +203,8 @@ def import_buildings(path: str | os.PathLike, origin: GeoOrigin, *,
                             file=name) from None
     except UnicodeDecodeError:
         raise ScenarioError("not UTF-8 text", file=name) from None
+    except RecursionError:
+        raise ScenarioError("invalid JSON: nested too deeply", file=name) from None
     except OSError as exc:
         raise ScenarioError(f"cannot read: {exc.strerror or exc}", file=name) from None
     proj = LocalProjection(origin)

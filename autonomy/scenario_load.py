@@ -116,6 +116,8 @@ def read_yaml(path: str | os.PathLike) -> Any:
         raise ScenarioError(f"invalid YAML: {where}{what}", file=name) from None
     except yaml.YAMLError as exc:
         raise ScenarioError(f"invalid YAML: {exc}", file=name) from None
+    except RecursionError:
+        raise ScenarioError("invalid YAML: nested too deeply", file=name) from None
 
 
 # --- typed field access with located errors -------------------------------------------------

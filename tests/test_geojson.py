@@ -111,6 +111,7 @@ def test_height_strings(text, metres):
     ("{not json", "invalid JSON: line 1"),
     ('{"type": "Topology"}', "not a FeatureCollection"),
     ('[1, 2]', "not a GeoJSON object"),
+    ("[" * 100_000 + "]" * 100_000, "nested too deeply"),
     ('{"type": "FeatureCollection", "features": 3}', "no 'features' list"),
 ])
 def test_broken_files_raise_one_clear_error(tmp_path, content, words):
