@@ -4,8 +4,10 @@ the real planner and navigator, on the reference city (shortened to keep the sui
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -136,3 +138,42 @@ def test_evaluate_prints_a_table_and_json(short_scenario):
         worst = [r["max_revisit_s"] for r in data["runs"] if r["policy"] == s["policy"]]
         assert s["max_revisit_mean_s"] == pytest.approx(np.mean(worst))
         assert s["collisions"] == 0
+
+
+def test_evaluate_table(short_scenario):
+    proc = _sunpatrol("evaluate", str(short_scenario), "--seeds", "1", "--policies", "max_gamma")
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert "max rev p90 s" in lines[0] and "plan p50 ms" in lines[0]
+    assert lines[2].split()[:3] == ["reference-2uav-200s", "max_gamma", "1"]
+
+
+def test_interrupted_simulation_leaves_a_valid_directory(short_scenario, tmp_path):
+    """Ctrl-C mid-run: exit 130, the tracks recorded so far are complete CSV rows, no report."""
+    data = json.loads(short_scenario.read_text())
+    data["duration_s"] = 3000.0          # long enough that the signal lands mid-run
+    long_file = tmp_path / "long.yaml"
+    long_file.write_text(json.dumps(data))
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "simulate", str(long_file),
+                             "--out", str(out), "--no-plots"], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    track = out / "tracks" / f"uav-{data['uavs'][0]['id']}.csv"
+    deadline = time.monotonic() + 120.0
+    while time.monotonic() < deadline and proc.poll() is None:
+        if track.exists() and track.stat().st_size > 20_000:
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr
+    assert not (out / "report.json").exists()
+    assert json.loads((out / "scenario.json").read_text())["duration_s"] == 3000.0
+    rows = read_csv(track)
+    n = len(rows["t_s"])
+    assert n > 100 and all(len(col) == n for col in rows.values())
+    assert rows["t_s"][-1] < 3000.0
+    assert np.all(np.diff(rows["t_s"]) > 0)
+    read_visits(out)
+    read_events(out)
