@@ -63,8 +63,15 @@ def main(config: EvaluateConfig) -> int:
     from autonomy.progress import Progress
     from autonomy.scenario_load import load_scenario
 
+    from autonomy.mission import check_time_step
+
     for path in config.scenario_paths:
-        load_scenario(path)     # a bad file fails here, with its own message, before any run
+        # A bad file or time step fails here, with its own message, before any run.
+        scenario = load_scenario(path)
+        try:
+            check_time_step(scenario.duration_s, config.dt_s)
+        except ValueError as exc:
+            raise UserError(f"{path}: --dt: {exc}") from exc
     jobs = jobs_for(config.scenario_paths, config.seeds, config.policies, config.dt_s)
     progress = Progress("evaluate")
     try:

@@ -51,13 +51,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(config: SimulateConfig) -> int:
-    from autonomy.mission import navigator_pilot, report_dict, simulate
+    from autonomy.mission import check_time_step, navigator_pilot, report_dict, simulate
     from autonomy.progress import Progress
     from autonomy.rundir import RunWriter
     from autonomy.scenario_load import load_scenario, scenario_to_dict
     from autonomy.world import World
 
     scenario = load_scenario(config.scenario_path)
+    try:
+        check_time_step(scenario.duration_s, config.dt_s)
+    except ValueError as exc:
+        raise UserError(f"--dt: {exc}") from exc
     seed = scenario.seed if config.seed is None else config.seed
     planner = scenario.planner
     if config.policy is not None:

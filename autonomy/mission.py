@@ -1,6 +1,7 @@
 """In-process mission simulation: every UAV of a scenario over [0, T] on one fixed time grid.
 
-No sockets, no clock reads, no global RNG. Each tick k (t_k = k * dt):
+No sockets, no global RNG, and no clock reads except the planner's own (its injected clock
+measures plan times and enforces `planner.deadline_s`). Each tick k (t_k = k * dt):
 
 1. coverage s_j(t_k) (eq. 11) for all U x N pairs at once: horizontal distance <= R, then
    camera LoS only for the pairs within R;
@@ -13,13 +14,14 @@ No sockets, no clock reads, no global RNG. Each tick k (t_k = k * dt):
 
 Visits are stretches of consecutive covered samples; the revisit time is eq. 12 by
 `autonomy.coverage`. Determinism: all randomness comes from `np.random.default_rng(seed)`'s
-children, one per UAV in index order, so a seed gives the same run whatever else is going on.
+children, one per UAV in index order, so a seed gives the same run whatever else is going on
+(provided no plan is cut short by the planner's wall-clock deadline, which depends on load).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Protocol, Sequence
 
 import numpy as np
@@ -197,15 +199,27 @@ def coverage_matrix(world: World, uav_xy: np.ndarray, target_xy: np.ndarray,
     return near
 
 
+def check_time_step(duration_s: float, dt_s: float) -> None:
+    """dt must be positive and divide T, so that the last tick is exactly T."""
+    if not (dt_s > 0.0 and math.isfinite(dt_s)):
+        raise ValueError(f"the time step must be a positive number of seconds, got {dt_s}")
+    n_ticks = round(duration_s / dt_s)
+    if n_ticks < 1 or abs(n_ticks * dt_s - duration_s) > 1e-6 * max(1.0, duration_s):
+        raise ValueError(f"the time step {dt_s:g} s does not divide the mission duration "
+                         f"{duration_s:g} s")
+
+
 def simulate(scenario: Scenario, pilot_factory: PilotFactory, *, seed: int,
              policy: str | None = None, dt_s: float = DEFAULT_DT_S,
              world: World | None = None, recorder: Recorder | None = None,
              progress: Callable[[float], None] | None = None) -> MissionResult:
-    """Run the mission. `progress(fraction)` is called once per tick (the caller throttles)."""
-    if not (dt_s > 0.0 and math.isfinite(dt_s)):
-        raise ValueError(f"dt_s must be a positive number, got {dt_s}")
+    """Run the mission. `policy` overrides `scenario.planner.policy`. `progress(fraction)` is
+    called once per tick (the caller throttles)."""
+    check_time_step(scenario.duration_s, dt_s)
+    if policy is not None and policy != scenario.planner.policy:
+        scenario = replace(scenario, planner=replace(scenario.planner, policy=policy))
+    policy = scenario.planner.policy
     world = world if world is not None else World.from_scenario(scenario)
-    policy = policy or scenario.planner.policy
     uav_specs, target_specs = scenario.uavs, scenario.targets
     n_uav, n_tgt = len(uav_specs), len(target_specs)
     trajectories = tuple(Trajectory.from_spec(t) for t in target_specs)
@@ -215,7 +229,7 @@ def simulate(scenario: Scenario, pilot_factory: PilotFactory, *, seed: int,
     states = [initial_state(u, scenario.altitude_m) for u in uav_specs]
     radius = np.array([u.footprint_radius_m for u in uav_specs], dtype=float)
 
-    n_ticks = max(1, int(round(scenario.duration_s / dt_s)))
+    n_ticks = int(round(scenario.duration_s / dt_s))
     t_grid = np.arange(n_ticks + 1, dtype=float) * dt_s
     # Targets' true positions at every tick, (K+1, N, 2), one vectorised lookup per target.
     target_xy = (np.stack([tr.positions(t_grid) for tr in trajectories], axis=1)

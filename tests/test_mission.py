@@ -154,5 +154,17 @@ def test_shadow_time_and_energy_bookkeeping():
 
 
 def test_bad_time_step_is_refused():
-    with pytest.raises(ValueError):
-        simulate(small_city(), ChasePilot, seed=0, dt_s=0.0)
+    for dt in (0.0, -1.0, float("nan"), 0.3):      # 0.3 s does not divide 200 s
+        with pytest.raises(ValueError):
+            simulate(small_city(duration_s=200.0), ChasePilot, seed=0, dt_s=dt)
+
+
+def test_policy_override_reaches_the_pilots():
+    seen = []
+
+    def factory(scenario, world, trajectories, index, rng):
+        seen.append(scenario.planner.policy)
+        return StraightPilot(scenario, world, trajectories, index, rng)
+
+    result = simulate(small_city(duration_s=10.0), factory, seed=0, policy="max_gamma")
+    assert result.policy == "max_gamma" and seen == ["max_gamma", "max_gamma"]
