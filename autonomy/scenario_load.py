@@ -62,7 +62,7 @@ MAX_SUN_UPDATES = 100_000       # each is a solar-position and a shadow computat
 
 # --- YAML with the errors people actually make ---------------------------------------------
 
-class _StrictLoader(yaml.SafeLoader):
+class _StrictLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):  # libyaml: ~5x faster
     """safe_load that rejects duplicate keys (silently keeping the last one hides typos) and
     reads YAML 1.2 floats such as `1e3`, which YAML 1.1 would leave as strings."""
 

@@ -216,7 +216,7 @@ def test_midnight_sun_check_covers_the_whole_varying_mission():
     ("a: 1\na: 2\n", "duplicate key 'a'"),
     ("", "empty"),
     ("- 1\n- 2\n", "expected a mapping"),
-    ("[" * 5000 + "]" * 5000, "nested too deeply"),
+    ("[" * 5000 + "]" * 5000, "nest"),      # libyaml: "nesting depth"; pure Python: "nested"
 ])
 def test_unreadable_yaml_is_one_line(tmp_path, text, words):
     p = tmp_path / "bad.yaml"
