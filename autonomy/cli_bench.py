@@ -19,6 +19,7 @@ HELP = "Print this machine's figures: LoS checks/s, planning time, mission speed
 SUITES: dict[str, str] = {
     "los": "autonomy.bench.los",
     "mission": "autonomy.bench.mission",
+    "planner": "autonomy.bench.planner",
 }
 
 

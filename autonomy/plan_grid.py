@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from autonomy.rrt import move_many
+from autonomy.rrt import arc_coefficients
 
 
 _QUAD_SEGS = 4
@@ -110,9 +110,11 @@ class GridMotionCheck:
         v = np.asarray(v, dtype=float)
         n = int(np.ceil(float(np.abs(v).max()) * dt_s / self.spacing_m)) + 1
         u = np.linspace(0.0, dt_s, max(2, n))[None, :]
-        px, py, _ = move_many(x[:, None], np.asarray(y, float)[:, None],
-                              np.asarray(th, float)[:, None], v[:, None],
-                              np.asarray(w, float)[:, None], u)
+        a, b = arc_coefficients(v[:, None], np.asarray(w, float)[:, None], u)
+        th = np.asarray(th, dtype=float)
+        c, s_ = np.cos(th)[:, None], np.sin(th)[:, None]
+        px = x[:, None] + a * c + b * s_
+        py = np.asarray(y, dtype=float)[:, None] + a * s_ - b * c
         t = np.asarray(t_s, dtype=float).reshape(-1)
         if t.size and self._sun(float(t.min())) == self._sun(float(t.max())):
             return self.grid(float(t.min())).lookup(px, py).all(axis=1)

@@ -52,6 +52,8 @@ SUBSTEPS = 4
 # Steps an ordinary sample is steered toward before the next sample (RRT-Connect's EXTEND
 # repeated): fewer, longer growth rounds.
 EXTEND_STEPS = 4
+# Random samples are drawn this far around the start and the target's reachable positions.
+FOCUS_MARGIN_M: float | None = 150.0
 # Greedy connect length cap, in steps, so one goal sample cannot eat the whole budget.
 CONNECT_STEPS = 80
 # The pursuit is checked and added in chunks so a blocked pursuit stops early.
@@ -195,6 +197,17 @@ def move_many(x: np.ndarray, y: np.ndarray, th: np.ndarray, v: np.ndarray, w: np
     return xs, ys, nth
 
 
+def arc_coefficients(v: np.ndarray, w: np.ndarray, dt_s) -> tuple[np.ndarray, np.ndarray]:
+    """(a, b) with move(x, y, th, v, w, dt) = (x + a cos th + b sin th, y + a sin th - b cos th,
+    th + w dt): the arc of eq. 1 in the vehicle's own frame, branch-free (sinc) so it holds for
+    straight lines too."""
+    d = w * dt_s
+    dist = v * dt_s
+    a = dist * np.sinc(d / np.pi)                       # r sin d
+    b = -dist * (0.5 * d) * np.sinc(d / (2 * np.pi)) ** 2  # r (cos d - 1)
+    return a, b
+
+
 def motion_triangles(x: np.ndarray, y: np.ndarray, th: np.ndarray, v: np.ndarray,
                      w: np.ndarray, dt_s: float, substeps: int = SUBSTEPS
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -261,17 +274,30 @@ class _Tree:
 
 
 # --- the verbs of Alg. 1 ----------------------------------------------------------------------
-def sample(rng: np.random.Generator, area, goal_xy: np.ndarray, goal_bias: float,
-           count: int) -> tuple[np.ndarray, np.ndarray]:
-    """`count` points in D; each is, with probability goal_bias, one of the target's predicted
-    positions `goal_xy` instead. Returns (count, 2) points and a (count,) goal mask."""
+def sample(rng: np.random.Generator, box: tuple[float, float, float, float],
+           goal_xy: np.ndarray, goal_bias: float, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """`count` points in the box (east_min, north_min, east_max, north_max); each is, with
+    probability goal_bias, one of the target's predicted positions `goal_xy` instead.
+    Returns (count, 2) points and a (count,) goal mask."""
     u = rng.random(count)
-    pts = np.column_stack([rng.uniform(area.east_min_m, area.east_max_m, count),
-                           rng.uniform(area.north_min_m, area.north_max_m, count)])
+    pts = np.column_stack([rng.uniform(box[0], box[2], count),
+                           rng.uniform(box[1], box[3], count)])
     goal = u < goal_bias
     if goal.any():
         pts[goal] = goal_xy[rng.integers(0, len(goal_xy), int(goal.sum()))]
     return pts, goal
+
+
+def sampling_box(area, x0: float, y0: float, goal_xy: np.ndarray
+                 ) -> tuple[float, float, float, float]:
+    """Where random samples are drawn: the part of D within FOCUS_MARGIN_M of the box around
+    the start and the target's reachable predicted positions (all of D if the margin is None)."""
+    a = (area.east_min_m, area.north_min_m, area.east_max_m, area.north_max_m)
+    if FOCUS_MARGIN_M is None:
+        return a
+    m = FOCUS_MARGIN_M
+    return (max(a[0], min(x0, goal_xy[:, 0].min()) - m), max(a[1], min(y0, goal_xy[:, 1].min()) - m),
+            min(a[2], max(x0, goal_xy[:, 0].max()) + m), min(a[3], max(y0, goal_xy[:, 1].max()) + m))
 
 
 def nearest(tree: _Tree, points: np.ndarray, max_k: int) -> np.ndarray:
@@ -285,15 +311,35 @@ def nearest(tree: _Tree, points: np.ndarray, max_k: int) -> np.ndarray:
     return np.argmin(d2, axis=1)
 
 
+@dataclass(frozen=True)
+class Controls:
+    """The discrete control set of `steer` with each control's one-step arc precomputed."""
+
+    speed_m_s: np.ndarray
+    yaw_rate_rad_s: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    dtheta: np.ndarray
+
+    @classmethod
+    def build(cls, speed_m_s: float, max_yaw_rate_rad_s: float, dt_s: float) -> "Controls":
+        v = np.repeat([speed_m_s, -speed_m_s], len(TURN_FRACTIONS))
+        w = np.tile(np.array(TURN_FRACTIONS) * max_yaw_rate_rad_s, 2)
+        a, b = arc_coefficients(v, w, dt_s)
+        return cls(v, w, a, b, w * dt_s)
+
+
 def steer(x: np.ndarray, y: np.ndarray, th: np.ndarray, toward: np.ndarray,
-          speeds: np.ndarray, rates: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """For M states, the control (v, omega) from the discrete set whose end point after dt is
-    nearest to `toward` (M, 2)."""
-    ex, ey, _ = move_many(x[:, None], y[:, None], th[:, None], speeds[None, :], rates[None, :],
-                          dt_s)
+          controls: Controls) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """For M states, the control from the discrete set whose end point after delta is nearest
+    to `toward` (M, 2). Returns the control indices and the end states (x, y, theta)."""
+    c, s_ = np.cos(th)[:, None], np.sin(th)[:, None]
+    ex = x[:, None] + controls.a * c + controls.b * s_
+    ey = y[:, None] + controls.a * s_ - controls.b * c
     d2 = (ex - toward[:, 0:1]) ** 2 + (ey - toward[:, 1:2]) ** 2
     best = np.argmin(d2, axis=1)
-    return speeds[best], rates[best]
+    rows = np.arange(len(x))
+    return best, ex[rows, best], ey[rows, best], th + controls.dtheta[best]
 
 
 def is_valid(check: MotionCheck, x: np.ndarray, y: np.ndarray, th: np.ndarray, v: np.ndarray,
@@ -348,8 +394,7 @@ def plan_intercept(start: VehicleState, target: Trajectory, world, model: Vehicl
     v_cmd = float(speed_m_s) if speed_m_s is not None else cruise_speed_m_s(model, settings)
     v_cmd = min(abs(v_cmd), model.max_speed_m_s)
     w_max = model.max_yaw_rate_rad_s
-    speeds = np.repeat([v_cmd, -v_cmd], len(TURN_FRACTIONS))
-    rates = np.tile(np.array(TURN_FRACTIONS) * w_max, 2)
+    controls = Controls.build(v_cmd, w_max, dt)
 
     def result(status: PlanStatus, reason: str, path=(), length=0.0, t_hit=None,
                nodes=1) -> InterceptPlan:
@@ -375,6 +420,7 @@ def plan_intercept(start: VehicleState, target: Trajectory, world, model: Vehicl
                       f"the target stays farther than v*t + R within the {settings.horizon_s:g} s"
                       " horizon")
     goal_xy = q_all[reachable]
+    box = sampling_box(world.area, x0, y0, goal_xy)
 
     while True:
         if tree.full:
@@ -384,7 +430,7 @@ def plan_intercept(start: VehicleState, target: Trajectory, world, model: Vehicl
             return result(PlanStatus.DEADLINE,
                           f"no intercept within the {settings.deadline_s:g} s deadline",
                           nodes=tree.n)
-        points, goal = sample(rng, world.area, goal_xy, settings.goal_bias, batch_size)
+        points, goal = sample(rng, box, goal_xy, settings.goal_bias, batch_size)
         growable = tree.k[:tree.n] < max_k
         if not growable.any():
             return result(PlanStatus.NO_TARGET_IN_HORIZON,
@@ -393,11 +439,11 @@ def plan_intercept(start: VehicleState, target: Trajectory, world, model: Vehicl
         # A goal sample is pursued from its nearest vertex, once per vertex (the pursuit from
         # a vertex is deterministic); otherwise it is an ordinary sample.
         pursue = goal & ~tree.connected[parents]
-        hit = _extend(tree, parents[~pursue], points[~pursue], speeds, rates, dt, t0, max_k,
+        hit = _extend(tree, parents[~pursue], points[~pursue], controls, dt, t0, max_k,
                       check, world, target, radius_m)
         if hit is None:
             for parent in np.unique(parents[pursue]):
-                hit = _connect(tree, int(parent), speeds, rates, dt, t0, max_k, check, world,
+                hit = _connect(tree, int(parent), controls, dt, t0, max_k, check, world,
                                target, radius_m)
                 if hit is not None or tree.full:
                     break
@@ -405,8 +451,8 @@ def plan_intercept(start: VehicleState, target: Trajectory, world, model: Vehicl
             return _found(tree, hit, t0, dt, target, began, clock)
 
 
-def _extend(tree: _Tree, parents: np.ndarray, points: np.ndarray, speeds: np.ndarray,
-            rates: np.ndarray, dt: float, t0: float, max_k: int, check: MotionCheck, world,
+def _extend(tree: _Tree, parents: np.ndarray, points: np.ndarray, controls: Controls,
+            dt: float, t0: float, max_k: int, check: MotionCheck, world,
             target: Trajectory, radius_m: float) -> int | None:
     """RRT steps for each (parent, sample): steer, and keep steering toward the same sample for
     up to EXTEND_STEPS steps (until within one step of it), check every motion, add each valid
@@ -416,17 +462,17 @@ def _extend(tree: _Tree, parents: np.ndarray, points: np.ndarray, speeds: np.nda
         return None
     x, y, th = tree.x[parents], tree.y[parents], tree.th[parents]
     k = tree.k[parents]
-    reach = np.abs(speeds).max() * dt
+    reach2 = (np.abs(controls.speed_m_s).max() * dt) ** 2
     live = np.ones(m, dtype=bool)
-    xs, ys, ths, vs, ws, ks, lives = [], [], [], [], [], [], []
+    xs, ys, ths, cs, ks, lives = [], [], [], [], [], []
     for _ in range(EXTEND_STEPS):
-        v, w = steer(x, y, th, points, speeds, rates, dt)
+        best, nx, ny, nth = steer(x, y, th, points, controls)
         live = live & (k < max_k)
-        xs.append(x), ys.append(y), ths.append(th), vs.append(v), ws.append(w), ks.append(k)
+        xs.append(x), ys.append(y), ths.append(th), cs.append(best), ks.append(k)
         lives.append(live)
-        x, y, th = move_many(x, y, th, v, w, dt)
+        x, y, th = nx, ny, nth
         k = k + 1
-        live = live & (np.hypot(points[:, 0] - x, points[:, 1] - y) > reach)
+        live = live & ((points[:, 0] - x) ** 2 + (points[:, 1] - y) ** 2 > reach2)
         if not live.any():
             break
     n = len(xs)
@@ -435,28 +481,33 @@ def _extend(tree: _Tree, parents: np.ndarray, points: np.ndarray, speeds: np.nda
     ok = np.zeros(m * n, dtype=bool)
     idx = np.flatnonzero(live_all)
     if idx.size:
-        ok[idx] = is_valid(check, cat(xs)[idx], cat(ys)[idx], cat(ths)[idx], cat(vs)[idx],
-                           cat(ws)[idx], t0 + cat(ks)[idx] * dt, dt)
+        ci = cat(cs)[idx]
+        ok[idx] = is_valid(check, cat(xs)[idx], cat(ys)[idx], cat(ths)[idx],
+                           controls.speed_m_s[ci], controls.yaw_rate_rad_s[ci],
+                           t0 + cat(ks)[idx] * dt, dt)
     ok = ok.reshape(m, n)
     # Only a prefix of valid motions joins the tree.
     prefix = np.cumprod(ok, axis=1).sum(axis=1)
-    v_all, w_all = np.stack(vs, axis=1), np.stack(ws, axis=1)
+    c_all = np.stack(cs, axis=1)
     added = []
     for i in np.flatnonzero(prefix):
         prev = int(parents[i])
+        px, py, pth = float(tree.x[prev]), float(tree.y[prev]), float(tree.th[prev])
         for j in range(int(prefix[i])):
             if tree.full:
                 break
-            vv, ww = float(v_all[i, j]), float(w_all[i, j])
-            nx, ny, nth = move(float(tree.x[prev]), float(tree.y[prev]), float(tree.th[prev]),
-                               vv, ww, dt)
-            prev = tree.add(nx, ny, wrap_angle(nth), vv, ww, prev)
+            c = int(c_all[i, j])
+            vv, ww = float(controls.speed_m_s[c]), float(controls.yaw_rate_rad_s[c])
+            # The vertex itself comes from the physics' own integrator.
+            px, py, pth = move(px, py, pth, vv, ww, dt)
+            pth = wrap_angle(pth)
+            prev = tree.add(px, py, pth, vv, ww, prev)
             added.append(prev)
     return _first_reached(tree, added, t0, dt, world, target, radius_m)
 
 
-def _connect(tree: _Tree, parent: int, speeds: np.ndarray, rates: np.ndarray, dt: float,
-             t0: float, max_k: int, check: MotionCheck, world, target: Trajectory,
+def _connect(tree: _Tree, parent: int, controls: Controls, dt: float, t0: float,
+             max_k: int, check: MotionCheck, world, target: Trajectory,
              radius_m: float) -> int | None:
     """Greedy pursuit from `parent` toward the target's position at the end of each step, in
     chunks; the valid prefix joins the tree. The pursuit from a vertex is deterministic, so the
@@ -467,38 +518,52 @@ def _connect(tree: _Tree, parent: int, speeds: np.ndarray, rates: np.ndarray, dt
     budget = min(CONNECT_STEPS, max_k - k)
     prev = parent
     close_for = 0
+    table = list(zip(controls.a.tolist(), controls.b.tolist(), controls.dtheta.tolist()))
+    r2 = radius_m * radius_m
     while budget > 0 and not tree.full:
         n = min(CONNECT_CHUNK, budget, len(tree.x) - tree.n)
-        q = target.positions(t0 + (k + 1 + np.arange(n)) * dt)
-        rx, ry, rth, rv, rw, ends = [], [], [], [], [], []
+        q = target.positions(t0 + (k + 1 + np.arange(n)) * dt).tolist()
+        rx, ry, rth, rc = [], [], [], []
         for j in range(n):
-            best = None
-            for sv, sw in zip(speeds, rates):
-                nx, ny, nth = move(x, y, th, float(sv), float(sw), dt)
-                d2 = (nx - q[j, 0]) ** 2 + (ny - q[j, 1]) ** 2
-                if best is None or d2 < best[0]:
-                    best = (d2, nx, ny, nth, float(sv), float(sw))
-            rx.append(x), ry.append(y), rth.append(th), rv.append(best[4]), rw.append(best[5])
-            x, y, th = best[1], best[2], wrap_angle(best[3])
-            ends.append((x, y, th))
+            c, s_ = math.cos(th), math.sin(th)
+            qx, qy = q[j]
+            best_d2, best_i = math.inf, 0
+            for i, (a, b, _) in enumerate(table):
+                dx = x + a * c + b * s_ - qx
+                dy = y + a * s_ - b * c - qy
+                d2 = dx * dx + dy * dy
+                if d2 < best_d2:
+                    best_d2, best_i = d2, i
+            rx.append(x), ry.append(y), rth.append(th), rc.append(best_i)
+            a, b, dth = table[best_i]
+            x, y, th = x + a * c + b * s_, y + a * s_ - b * c, th + dth
             # A few steps inside R give the camera a chance to see past a wall.
-            if best[0] <= radius_m * radius_m:
+            if best_d2 <= r2:
                 close_for += 1
                 if close_for >= CONNECT_CLOSE_STEPS:
                     break
         m = len(rx)
-        ok = is_valid(check, np.array(rx), np.array(ry), np.array(rth), np.array(rv),
-                      np.array(rw), t0 + (k + np.arange(m)) * dt, dt)
+        ci = np.array(rc)
+        ok = is_valid(check, np.array(rx), np.array(ry), np.array(rth),
+                      controls.speed_m_s[ci], controls.yaw_rate_rad_s[ci],
+                      t0 + (k + np.arange(m)) * dt, dt)
         bad = np.flatnonzero(~ok)
         keep = m if bad.size == 0 else int(bad[0])
         added = []
+        px, py, pth = float(tree.x[prev]), float(tree.y[prev]), float(tree.th[prev])
         for j in range(keep):
-            prev = tree.add(*ends[j], rv[j], rw[j], prev)
+            vv = float(controls.speed_m_s[rc[j]])
+            ww = float(controls.yaw_rate_rad_s[rc[j]])
+            px, py, pth = move(px, py, pth, vv, ww, dt)
+            pth = wrap_angle(pth)
+            prev = tree.add(px, py, pth, vv, ww, prev)
             tree.connected[prev] = True
             added.append(prev)
         hit = _first_reached(tree, added, t0, dt, world, target, radius_m)
         if hit is not None or keep < m or close_for >= CONNECT_CLOSE_STEPS:
             return hit
+        # Continue from the exact vertex, not the rollout's estimate.
+        x, y, th = px, py, pth
         k += m
         budget -= m
     return None
