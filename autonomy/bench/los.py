@@ -7,7 +7,7 @@ safety radius 5 m, sun at azimuth 135 deg, elevation 50 deg.
 
 The headline figure is camera LoS as the coverage test (Definition 1) asks it: a UAV at a
 random point at z, a ground point random within the footprint radius R of it, many pairs per
-call, one process. Also printed: LoS between random points anywhere in the area (long rays:
+call, one process; rates are per CPU second of the process (best of 3). Also printed: LoS between random points anywhere in the area (long rays:
 an upper bound on the work per check), obstacle_free and segments_sunlit on RRT-sized edges,
 and the cost of one small call.
 """
@@ -71,13 +71,15 @@ def broadway_city(path: Path) -> World:
 
 
 def _rate(fn, n: int, repeats: int) -> float:
+    """Checks per CPU second of this (single-threaded) process, best of `repeats`: CPU time
+    rather than wall time, so that other jobs on a shared machine disturb the figure less."""
     fn()                                        # warm caches and indexes
     best = math.inf
     for _ in range(repeats):
-        began = time.perf_counter()
+        began = time.process_time()
         fn()
-        best = min(best, time.perf_counter() - began)
-    return n / best
+        best = min(best, time.process_time() - began)
+    return n / max(best, 1e-9)
 
 
 def _points(world: World, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -100,7 +102,8 @@ def bench_city(name: str, world: World, n: int, repeats: int,
                rng: np.random.Generator) -> list[str]:
     air = _points(world, n, rng)
     near = _around(air, FOOTPRINT_RADIUS_M, rng)
-    far = _points(world, n, rng)
+    n_far = max(n // 4, 1)                      # long rays cost more: a smaller batch
+    far = _points(world, n_far, rng)
     step = _around(air, EDGE_M, rng)
     visible = world.camera_los(air, near)
     cam = _rate(lambda: world.camera_los(air, near), n, repeats)
@@ -110,24 +113,24 @@ def bench_city(name: str, world: World, n: int, repeats: int,
              f"{world.area.width_m:.0f} m x {world.area.height_m:.0f} m, batch {n}",
              f"  camera LoS, ground within R = {FOOTPRINT_RADIUS_M:.0f} m: {_m(cam)}"
              f"{verdict}; {visible.mean():.0%} visible"]
-    anywhere = _rate(lambda: world.camera_los(air, far), n, repeats)
+    anywhere = _rate(lambda: world.camera_los(air[:n_far], far), n_far, repeats)
     lines.append(f"  camera LoS, ground anywhere in D: {_m(anywhere)}")
     free = _rate(lambda: world.obstacle_free(air, step), n, repeats)
     lit = _rate(lambda: world.segments_sunlit(air, step), n, repeats)
     lines.append(f"  obstacle_free, {EDGE_M:.0f} m edges: {_m(free)}; segments_sunlit, "
                  f"{EDGE_M:.0f} m edges: {_m(lit)}; shadow {world.shadow_fraction():.0%} of D")
     small = []
-    for k in (1, 10):
+    for k in (1, 10, 100):
         calls = 300
-        began = time.perf_counter()
+        began = time.process_time()
         for i in range(calls):
             world.camera_los(air[i:i + k], near[i:i + k])
-        small.append(f"{k}: {(time.perf_counter() - began) / calls * 1e6:.0f} us")
-    began = time.perf_counter()
-    for i in range(1000):
+        small.append(f"{k}: {(time.process_time() - began) / calls * 1e6:.0f} us")
+    began = time.process_time()
+    for i in range(3000):
         world.sunlit_at(float(air[i, 0]), float(air[i, 1]), ALTITUDE_M, 0.0)
-    tick_us = (time.perf_counter() - began) / 1000 * 1e6
-    lines.append(f"  one camera_los call of " + ", ".join(small)
+    tick_us = (time.process_time() - began) / 3000 * 1e6
+    lines.append("  one camera_los call of " + ", ".join(small)
                  + f"; sunlit_at (vehicle tick, at z): {tick_us:.1f} us")
     return lines
 
