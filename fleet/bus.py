@@ -214,13 +214,22 @@ class FleetBus:
         if not isinstance(self.role, UavRole) or self.role.uav_id != uav_id:
             raise ValueError(f"{self.role} may not publish {what} for UAV {uav_id}")
 
-    def _put(self, key: str, payload: Payload, cache: bool) -> None:
-        data = codec.encode(payload)
-        session = self._require_session()
+    def _publisher(self, key: str, *, must_arrive: bool) -> zenoh.Publisher:
         publisher = self._publishers.get(key)
         if publisher is None:
-            publisher = session.declare_publisher(key, encoding=_ENCODING)
+            # Soft state is republished every second: under congestion the newest one matters
+            # and an old one may be dropped. A visit report is history: block rather than lose.
+            congestion = (zenoh.CongestionControl.BLOCK if must_arrive
+                          else zenoh.CongestionControl.DROP)
+            publisher = self._require_session().declare_publisher(
+                key, encoding=_ENCODING, congestion_control=congestion,
+                reliability=zenoh.Reliability.RELIABLE)
             self._publishers[key] = publisher
+        return publisher
+
+    def _put(self, key: str, payload: Payload, cache: bool) -> None:
+        data = codec.encode(payload)
+        publisher = self._publisher(key, must_arrive=False)
         if cache:
             with self._lock:
                 self._own_cache[key] = data
@@ -240,11 +249,7 @@ class FleetBus:
         key = keys.visit(self.config.fleet, visit.uav_id, visit.target_id)
         data = codec.encode(visit)
         self._apply(visit)
-        publisher = self._publishers.get(key)
-        if publisher is None:
-            publisher = self._require_session().declare_publisher(key, encoding=_ENCODING)
-            self._publishers[key] = publisher
-        publisher.put(data)
+        self._publisher(key, must_arrive=True).put(data)
 
     def publish_target_state(self, target: TargetState) -> None:
         if not isinstance(self.role, TargetEmulatorRole):
@@ -325,7 +330,7 @@ class FleetBus:
     # ------------------------------------------------------------ inbound
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        if sample.kind is not zenoh.SampleKind.PUT:
+        if sample.kind != zenoh.SampleKind.PUT:
             return
         self._receive(str(sample.key_expr), sample.payload.to_bytes())
 
@@ -374,7 +379,7 @@ class FleetBus:
         if uav_id is None:
             self._counter.add(RejectReason.BAD_KEY, f"liveliness {key[:100]}")
             return
-        alive = sample.kind is zenoh.SampleKind.PUT
+        alive = sample.kind == zenoh.SampleKind.PUT
         with self._lock:
             changed = (uav_id in self._alive) != alive
             (self._alive.add if alive else self._alive.discard)(uav_id)
