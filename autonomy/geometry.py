@@ -207,30 +207,37 @@ class PrismSet:
         gy0, gx0 = self.grid_y0_m, self.grid_x0_m
         ylo = np.minimum(y0, y1) - tol
         yhi = np.maximum(y0, y1) + tol
-        r0 = np.clip(np.floor((ylo - gy0) / c), 0, self.ny - 1).astype(np.int64)
-        r1 = np.clip(np.floor((yhi - gy0) / c), -1, self.ny - 1).astype(np.int64)
+        r0 = np.minimum(np.maximum(np.floor((ylo - gy0) / c), 0), self.ny - 1).astype(np.int64)
+        r1 = np.minimum(np.maximum(np.floor((yhi - gy0) / c), -1), self.ny - 1).astype(np.int64)
         outside = (yhi < gy0) | (ylo > gy0 + self.ny * c)
         nrows = np.where(outside, 0, np.maximum(r1 - r0 + 1, 0))
-        seg, k = _expand(nrows)
+        if nrows.max() <= 1:
+            # Every segment within one row of cells (the usual short segment): its columns
+            # are those of its box, no need to clip it to the row's band.
+            seg = np.nonzero(nrows)[0]
+            row = r0[seg]
+            xlo = np.minimum(x0[seg], x1[seg]) - tol
+            xhi = np.maximum(x0[seg], x1[seg]) + tol
+        else:
+            seg, k = _expand(nrows)
+            row = r0[seg] + k
+            sx0, sy0, sx1, sy1 = x0[seg], y0[seg], x1[seg], y1[seg]
+            dy = sy1 - sy0
+            band_lo = gy0 + row * c
+            flat = np.abs(dy) < 1e-12
+            inv = 1.0 / np.where(flat, 1.0, dy)
+            ta = np.where(flat, 0.0, (band_lo - sy0) * inv)
+            tb = np.where(flat, 1.0, (band_lo + c - sy0) * inv)
+            t_lo = np.minimum(np.maximum(np.minimum(ta, tb), 0.0), 1.0)
+            t_hi = np.minimum(np.maximum(np.maximum(ta, tb), 0.0), 1.0)
+            xa = sx0 + t_lo * (sx1 - sx0)
+            xb = sx0 + t_hi * (sx1 - sx0)
+            xlo = np.minimum(xa, xb) - tol
+            xhi = np.maximum(xa, xb) + tol
         if len(seg) == 0:
             return seg, seg
-        row = r0[seg] + k
-        sx0, sy0, sx1, sy1 = x0[seg], y0[seg], x1[seg], y1[seg]
-        dy = sy1 - sy0
-        band_lo = gy0 + row * c
-        band_hi = band_lo + c
-        flat = np.abs(dy) < 1e-12
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ta = np.where(flat, 0.0, (band_lo - sy0) / dy)
-            tb = np.where(flat, 1.0, (band_hi - sy0) / dy)
-        t_lo = np.clip(np.minimum(ta, tb), 0.0, 1.0)
-        t_hi = np.clip(np.maximum(ta, tb), 0.0, 1.0)
-        xa = sx0 + t_lo * (sx1 - sx0)
-        xb = sx0 + t_hi * (sx1 - sx0)
-        xlo = np.minimum(xa, xb) - tol
-        xhi = np.maximum(xa, xb) + tol
-        c0 = np.clip(np.floor((xlo - gx0) / c), 0, self.nx - 1).astype(np.int64)
-        c1 = np.clip(np.floor((xhi - gx0) / c), -1, self.nx - 1).astype(np.int64)
+        c0 = np.minimum(np.maximum(np.floor((xlo - gx0) / c), 0), self.nx - 1).astype(np.int64)
+        c1 = np.minimum(np.maximum(np.floor((xhi - gx0) / c), -1), self.nx - 1).astype(np.int64)
         xout = (xhi < gx0) | (xlo > gx0 + self.nx * c)
         ncols = np.where(xout, 0, np.maximum(c1 - c0 + 1, 0))
         rr, kk = _expand(ncols)
@@ -279,14 +286,13 @@ class PrismSet:
         px, py, pz = p[:, 0], p[:, 1], p[:, 2]
         qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
         # Height clip, per pair: parameter range [lo, hi] of s (p + s (q - p)) with z in [0, h].
-        h = self.heights_m[self.parent[piece]]
-        z0, z1 = pz[seg], qz[seg]
-        dz = z1 - z0
-        level = np.abs(dz) < 1e-12
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s_top = (h - z0) / dz
-            s_gnd = -z0 / dz
-        rising = dz > 0
+        h = self._piece_heights[piece]
+        dz_s = qz - pz
+        level_s = np.abs(dz_s) < 1e-12
+        inv_s = 1.0 / np.where(level_s, 1.0, dz_s)
+        z0, inv, level, rising = pz[seg], inv_s[seg], level_s[seg], (dz_s > 0.0)[seg]
+        s_top = (h - z0) * inv
+        s_gnd = -z0 * inv
         lo = np.where(level, 0.0, np.maximum(0.0, np.where(rising, s_gnd, s_top)))
         hi = np.where(level, 1.0, np.minimum(1.0, np.where(rising, s_top, s_gnd)))
         keep = np.where(level, (z0 >= 0.0) & (z0 < h), hi > lo)
@@ -374,6 +380,10 @@ class PrismSet:
             if poly.intersects(geom) and not poly.touches(geom):
                 return True
         return False
+
+    @cached_property
+    def _piece_heights(self) -> np.ndarray:
+        return self.heights_m[self.parent]
 
     @cached_property
     def _heights(self) -> list[float]:
