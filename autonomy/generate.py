@@ -78,8 +78,8 @@ class CityParams:
             raise UserError("max_height_m must be >= min_height_m")
         if self.max_speed_m_s < self.min_speed_m_s:
             raise UserError("max target speed must be >= min target speed")
-        if self.sun_elevation_deg > 90.0:
-            raise UserError("sun elevation must be in (0, 90] deg")
+        if not 1.0 <= self.sun_elevation_deg <= 90.0:
+            raise UserError("sun elevation must be in [1, 90] deg (the scenario format's bound)")
         if not 0.0 <= self.building_probability <= 1.0:
             raise UserError("building_probability must be in [0, 1]")
         if self.lots_per_block < 1:
@@ -176,14 +176,16 @@ def _drive(grid: StreetGrid, start: tuple[int, int], speed_m_s: float, duration_
         forward = [o for o in options if o != came_from] or options
         ni, nj = forward[int(rng.integers(len(forward)))]
         leg = math.hypot(grid.xs_m[ni] - grid.xs_m[i], grid.ys_m[nj] - grid.ys_m[j])
-        t_next = t + leg / speed_m_s
+        # Times are kept in ms so the file stays readable; t is always the rounded value, so
+        # the speed on every leg stays the target's speed (the last, cut at T, exactly).
+        t_next = round(t + leg / speed_m_s, 3)
         if t_next >= duration_s:
-            frac = (duration_s - t) / (t_next - t)
+            frac = (duration_s - t) * speed_m_s / leg
             e = grid.xs_m[i] + frac * (grid.xs_m[ni] - grid.xs_m[i])
             n = grid.ys_m[j] + frac * (grid.ys_m[nj] - grid.ys_m[j])
-            wps.append(Waypoint(duration_s, round(e, 3), round(n, 3)))
+            wps.append(Waypoint(duration_s, e, n))
             break
-        wps.append(Waypoint(round(t_next, 3), grid.xs_m[ni], grid.ys_m[nj]))
+        wps.append(Waypoint(t_next, grid.xs_m[ni], grid.ys_m[nj]))
         came_from, (i, j), t = (i, j), (ni, nj), t_next
     return tuple(wps)
 

@@ -57,6 +57,8 @@ PLANNER_BOUNDS: dict[str, tuple[float | None, float | None, bool, bool]] = {
 
 MAX_AREA_COORD_M = 50_000.0     # |corner| bound: farther, the flat local frame is too coarse
 MAX_DURATION_S = 7 * 86400.0
+# Lower, shadows run for kilometres (h / tan(elevation)) and the panel harvests almost nothing.
+MIN_SUN_ELEVATION_DEG = 1.0
 MAX_SUN_UPDATES = 100_000       # each is a solar-position and a shadow computation
 
 
@@ -336,7 +338,7 @@ def _sun(ctx: _Ctx, value: Any) -> SunSpec:
         az = _one_of_units(ctx, m, "sun", ("azimuth_deg", "azimuth_rad"), (rad, 1.0), True,
                            lo=0.0, hi=360.0, hi_open=True)
         el = _one_of_units(ctx, m, "sun", ("elevation_deg", "elevation_rad"), (rad, 1.0), True,
-                           lo=0.0, hi=90.0, lo_open=True)
+                           lo=MIN_SUN_ELEVATION_DEG, hi=90.0)
         return SunSpec(fixed=SunState(az, el))
     if "start_utc" not in m:
         raise ctx.error("sun", "give azimuth_deg + elevation_deg (fixed sun) or start_utc (computed)")
@@ -581,8 +583,9 @@ def _check_sun_up(ctx: _Ctx, scenario: Scenario) -> None:
         times = list(np.arange(0.0, scenario.duration_s, spec.update_period_s)) + [scenario.duration_s]
     for t in times:
         el = sun_at(spec, scenario.origin, float(t)).elevation_rad
-        if el <= 0.0:
-            raise ctx.error("sun.start_utc", f"the sun is below the horizon at t = {t:g} s "
+        if el < math.radians(MIN_SUN_ELEVATION_DEG):
+            where = "below the horizon" if el <= 0.0 else f"less than {MIN_SUN_ELEVATION_DEG:g} deg high"
+            raise ctx.error("sun.start_utc", f"the sun is {where} at t = {t:g} s "
                                              f"(elevation {math.degrees(el):.1f} deg): "
                                              f"a solar UAV mission needs daylight")
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from shapely.geometry import Point, Polygon
 
@@ -68,6 +68,7 @@ def check_valid(params: CityParams, seed: int) -> None:
 
 @given(seed=st.integers(0, 2**32 - 1), density=st.floats(0.0, 1.0), lots=st.integers(1, 3),
        elevation=st.floats(30.0, 80.0))
+@example(seed=27148044, density=0.5, lots=2, elevation=30.0)   # a short last leg, once too fast
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 def test_generated_cities_are_valid(seed, density, lots, elevation):
     params = replace(SMALL, building_probability=density, lots_per_block=lots,

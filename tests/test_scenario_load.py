@@ -206,7 +206,8 @@ def test_midnight_sun_check_covers_the_whole_varying_mission():
     doc["duration_s"] = 3600
     doc["buildings"] = []           # the low evening sun would put the start in a shadow
     err = error_of(doc)
-    assert "below the horizon at t = " in err.problem and err.field == "sun.start_utc"
+    assert "at t = " in err.problem and err.field == "sun.start_utc"
+    assert "below the horizon" in err.problem or "less than 1 deg high" in err.problem
     doc["sun"]["varying"] = False
     assert scenario_from_dict(doc).sun.varying is False
 
