@@ -8,6 +8,7 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -27,7 +28,9 @@ SMALL_BATTERY_J = 10.0 * 3600.0
 def make_city() -> Scenario:
     """Sun from the south at 45 deg. 'tower' (120 m) shades the strip north of it at z = 65 m
     for (120 - 65) / tan 45 = 55 m (north to 555 m); 'low' (30 m) is a building a vehicle can
-    fly into. Scenario files require sunlit starts outside buildings, so the tests fly there."""
+    fly into. Scenario files require sunlit starts (at z) outside buildings, so the tests fly
+    there. EMPTY and LOW_ENERGY start sunlit at z but in the tower's longer shadow on the
+    ground (north to 620 m), so their panels cannot recharge them while landed."""
     buildings = (
         Building("tower", ((400.0, 400.0), (500.0, 400.0), (500.0, 500.0), (400.0, 500.0)), 120.0),
         Building("low", ((780.0, 780.0), (820.0, 780.0), (820.0, 820.0), (780.0, 820.0)), 30.0),
@@ -36,8 +39,8 @@ def make_city() -> Scenario:
         UavSpec(IN_SUN, Pose(100.0, 100.0, 0.0), battery_capacity_j=SMALL_BATTERY_J),
         UavSpec(IN_SHADOW, Pose(450.0, 580.0, -math.pi / 2), battery_capacity_j=SMALL_BATTERY_J),
         UavSpec(IN_BUILDING, Pose(760.0, 800.0, 0.0)),
-        UavSpec(EMPTY, Pose(200.0, 100.0, 0.0), initial_energy_j=0.0),
-        UavSpec(LOW_ENERGY, Pose(300.0, 100.0, 0.0), initial_energy_j=1500.0),
+        UavSpec(EMPTY, Pose(430.0, 600.0, 0.0), initial_energy_j=0.0),
+        UavSpec(LOW_ENERGY, Pose(470.0, 600.0, 0.0), initial_energy_j=1500.0),
     )
     targets = (TargetSpec(0, (Waypoint(0.0, 600.0, 200.0),)),)
     sun = SunSpec(fixed=SunState(math.radians(180.0), SUN_ELEVATION_RAD))
@@ -52,9 +55,9 @@ def write_city(path: Path) -> Path:
 
 class GroundStation:
     """A pymavlink udpin endpoint on an ephemeral port; the emulator sends to it (udpout) and
-    it answers to the address the telemetry came from. It sends its own HEARTBEAT every
-    `heartbeat_every_s` of wall time from inside every wait, so the controller-heartbeat
-    failsafe stays quiet unless a test stops it."""
+    it answers to the address the telemetry came from. It sends its own HEARTBEAT (and the
+    `streaming` setpoint, if any) every `heartbeat_every_s` of wall time, so the
+    controller-heartbeat failsafe stays quiet unless a test stops it."""
 
     def __init__(self, sysid: int = 255, compid: int = 190, heartbeat_every_s: float = 0.02):
         self.conn = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=sysid,
@@ -62,8 +65,9 @@ class GroundStation:
         self.port = self.conn.port.getsockname()[1]
         self.heartbeat_every_s = heartbeat_every_s
         self.heartbeats = True
-        self._last_hb = 0.0
-        self._last_stream = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+        self._thread.start()
         self.target_system = 0
         self.statustexts: list[str] = []
         self.streaming = None          # a callable re-sent with each heartbeat (a setpoint)
@@ -73,17 +77,20 @@ class GroundStation:
         return self.conn.mav
 
     def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
         self.conn.close()
 
-    def _tick(self) -> None:
-        now = time.monotonic()
-        if self.heartbeats and self.target_system and now - self._last_hb > self.heartbeat_every_s:
-            self._last_hb = now
-            self.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS,
-                                    mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        if self.streaming is not None and now - self._last_stream > self.heartbeat_every_s:
-            self._last_stream = now
-            self.streaming()
+    def _beat(self) -> None:
+        # Its own thread, so a station that is not being read (another vehicle's turn in a
+        # test) still looks alive to its vehicle. pymavlink's send is one sendto per frame.
+        while not self._stop.wait(self.heartbeat_every_s):
+            if self.heartbeats and self.target_system:
+                self.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS,
+                                        mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            streaming = self.streaming
+            if streaming is not None:
+                streaming()
 
     def drain(self) -> None:
         """Drop what is queued, so the next recv() sees fresh telemetry."""
@@ -100,7 +107,6 @@ class GroundStation:
             types = [types]
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            self._tick()
             m = self.conn.recv_match(blocking=True, timeout=0.01)
             if m is None:
                 continue
@@ -132,12 +138,15 @@ class GroundStation:
         return hb
 
     def command(self, command: int, *params: float, timeout_s: float = 5.0):
+        # A socket left unread overflows and would drop the reply: read it empty first.
+        self.drain()
         p = list(params) + [0.0] * (7 - len(params))
         self.mav.command_long_send(self.target_system, 1, command, 0, *p)
         return self.recv("COMMAND_ACK", timeout_s=timeout_s,
                          condition=lambda m: m.command == command)
 
     def command_int(self, command: int, *params: float, frame: int = 0, timeout_s: float = 5.0):
+        self.drain()
         p = list(params) + [0.0] * (7 - len(params))
         self.mav.command_int_send(self.target_system, 1, frame, command, 0, 0, p[0], p[1], p[2],
                                   p[3], int(p[4]), int(p[5]), p[6])
@@ -160,6 +169,7 @@ class GroundStation:
         return ack.result
 
     def set_param(self, name: str, value: float):
+        self.drain()
         self.mav.param_set_send(self.target_system, 1, name.encode(), value,
                                 mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
         return self.recv("PARAM_VALUE", condition=lambda m: m.param_id == name)
