@@ -24,6 +24,7 @@ import zenoh
 
 from autonomy.errors import UserError
 from fleet import codec, keys
+from fleet.claims import ClaimResolution, resolve_claims
 from fleet.codec import DecodeError, Freshness, RejectReason
 from fleet.schema import Claim, Payload, TargetState, UavState, VisitEvent, VisitLog
 from fleet.visits import VisitLedger
@@ -139,6 +140,7 @@ class FleetBus:
         self._lock = threading.Lock()
         self._counter = RejectionCounter()
         self._accepted = 0
+        self._claim_conflicts = 0
         self._ledger = VisitLedger(config.visit_merge_gap_s)
         self._states: dict[int, UavState] = {}
         self._claims: dict[int, Claim] = {}
@@ -275,6 +277,18 @@ class FleetBus:
         with self._lock:
             return dict(self._claims)
 
+    def claim_resolution(self) -> ClaimResolution:
+        """Who holds which target now, by the fleet's common rule (fleet.claims)."""
+        with self._lock:
+            claims, alive = list(self._claims.values()), frozenset(self._alive)
+        return resolve_claims(claims, alive)
+
+    @property
+    def claim_conflicts(self) -> int:
+        """Claims received for a target another live UAV was claiming too."""
+        with self._lock:
+            return self._claim_conflicts
+
     def target_states(self) -> dict[int, TargetState]:
         with self._lock:
             return dict(self._targets)
@@ -358,6 +372,11 @@ class FleetBus:
                 if previous is None or payload.t_s >= previous.t_s:
                     self._claims[payload.uav_id] = payload
                     callback = self._handlers.on_claim
+                    if payload.target_id is not None and (
+                            previous is None or previous.target_id != payload.target_id) and any(
+                            c.target_id == payload.target_id and c.uav_id != payload.uav_id
+                            and c.uav_id in self._alive for c in self._claims.values()):
+                        self._claim_conflicts += 1
             elif isinstance(payload, TargetState):
                 previous = self._targets.get(payload.target_id)
                 if previous is None or payload.t_s >= previous.t_s:

@@ -222,3 +222,31 @@ def test_shipped_zenoh_configs_load_with_multicast_off_and_a_flight_lease(name):
     assert json.loads(config.get_json("scouting/multicast/enabled")) is False
     assert json.loads(config.get_json("transport/link/tx/lease")) == 3000
     assert json.loads(config.get_json("mode")) in ("peer", "client", "router")
+
+
+def test_conflicting_claims_are_counted_and_resolved_among_live_uavs():
+    fleet, port, epoch = fleet_name(), free_port(), time.time()
+    now = lambda: time.time() - epoch  # noqa: E731
+    config = BusConfig(SITL_CONFIG, fleet=fleet, listen=(endpoint(port),), connect=())
+    with FleetBus(config, UavRole(1), now_s=now) as bus:
+        raw = raw_session(port)
+        try:
+            tokens = [raw.liveliness().declare_token(keys.alive_uav(fleet, u)) for u in (3, 4)]
+            wait_for(lambda: bus.alive_uavs() == {1, 3, 4}, 5.0)
+            wait_subscribed(raw, keys.claim(fleet, 3))
+            t = now()
+            bus.publish_claim(Claim(1, t, 7, t + 50.0))
+            for uav in (4, 3):
+                raw.put(keys.claim(fleet, uav), codec.encode(Claim(uav, t, 7, t + 20.0)),
+                        congestion_control=zenoh.CongestionControl.BLOCK)
+            wait_for(lambda: len(bus.claims()) == 3, 5.0)
+            assert bus.claim_conflicts == 2
+            resolution = bus.claim_resolution()
+            assert resolution.holder(7) == 3          # same intercept as 4: lower id wins
+            assert resolution.lost(1) and resolution.lost(4)
+            # UAV 3 dies: its claim no longer holds the target.
+            tokens[0].undeclare()
+            wait_for(lambda: 3 not in bus.alive_uavs(), 5.0)
+            assert bus.claim_resolution().holder(7) == 4
+        finally:
+            raw.close()

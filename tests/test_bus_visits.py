@@ -6,7 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from autonomy.coverage import Visit, merge_visits, revisit_time
-from fleet.schema import VisitEvent
+from fleet.claims import resolve_claims
+from fleet.schema import Claim, VisitEvent
 from fleet.visits import VisitLedger
 
 DURATION_S = 500.0
@@ -74,3 +75,30 @@ def test_an_adding_nothing_report_returns_the_same_ledger():
     assert ledger.with_event(VisitEvent(2, 0, 12.0, 21.0)) is not ledger
     assert VisitLedger().last_visit_end_s(0) is None
     assert VisitLedger().revisit_time_s(0, DURATION_S) == DURATION_S
+
+
+# ------------------------------------------------------------------ claim conflicts
+
+claim_lists = st.lists(st.builds(
+    Claim, uav_id=st.integers(1, 6), t_s=st.just(0.0),
+    target_id=st.one_of(st.none(), st.integers(0, 3)),
+    intercept_t_s=st.floats(0, 100)).map(
+        lambda c: c if c.target_id is not None else Claim(c.uav_id, c.t_s, None, None)),
+    max_size=12, unique_by=lambda c: c.uav_id)
+
+
+@settings(max_examples=200, deadline=None)
+@given(claim_lists, st.frozensets(st.integers(1, 6)), st.randoms(use_true_random=False))
+def test_claim_resolution_is_one_holder_per_target_earliest_intercept_wins(claims, alive, rnd):
+    result = resolve_claims(claims, alive)
+    shuffled = list(claims)
+    rnd.shuffle(shuffled)
+    assert resolve_claims(shuffled, alive) == result
+    live = [c for c in claims if c.uav_id in alive and c.target_id is not None]
+    assert sorted(result.winners) == sorted({c.target_id for c in live})
+    for target_id, winner in result.winners.items():
+        rivals = [c for c in live if c.target_id == target_id]
+        assert (winner.intercept_t_s, winner.uav_id) == min(
+            (c.intercept_t_s, c.uav_id) for c in rivals)
+    assert len(result.losers) + len(result.winners) == len(live)
+    assert all(not result.lost(c.uav_id) for c in result.winners.values())
