@@ -2,19 +2,24 @@
 
 A `PrismSet` holds vertical prisms (polygon footprints with holes, each with a height; an
 infinite height makes it a plain 2D polygon set, used for shadows and grown obstacles) as flat
-numpy edge arrays plus a uniform grid over their bounding boxes. A query takes N segments at
-once and does, all vectorised:
+numpy edge arrays plus a uniform grid; polygons with many edges spanning several cells are cut
+into grid-sized pieces first. A query takes N segments at once (in chunks) and does, all
+vectorised:
 
 1. broad phase: the grid cells each segment's 2D projection passes through (row by row, so a
-   long diagonal does not pay for its whole bounding box), the polygons listed in those cells,
-   then a slab test of the height-clipped segment against each polygon's box;
-2. narrow phase: every surviving (segment, polygon) pair against all the polygon's edges:
-   a proper crossing of an edge means the segment enters the interior; with no crossing the
-   whole segment lies on one side of the boundary, decided by the parity of a ray from its
-   midpoint;
-3. pairs whose answer hinges on a near-contact (an endpoint of an edge or of the segment closer
-   than `CONTACT_TOL_M` to the other's line) are re-decided exactly with GEOS (shapely
-   `relate`), so grazing contacts follow one rule and the fast path never guesses.
+   long diagonal does not pay for its whole bounding box), the pieces listed in those cells,
+   the segment clipped to each piece's height band, and a box test against the piece;
+2. narrow phase: the piece's edges whose boxes meet the segment's box, in one pass: a proper
+   crossing of an edge means the segment enters the interior; with no crossing and no near
+   contact the segment lies wholly on one side of the boundary, so it is inside only if the
+   piece's box holds it all, and then one point test (its midpoint) decides;
+3. pairs whose answer hinges on a near contact (an endpoint of an edge or of the segment closer
+   than `CONTACT_TOL_M` to the other's line) are decided exactly by GEOS (shapely
+   `relate_pattern` against the parent polygon), so grazing contacts follow one rule and the
+   fast path never guesses.
+
+Batches of a few segments skip numpy for a plain-Python loop over the nearby parents with
+GEOS's prepared predicates (`_one_blocked`), which has far less fixed cost per call.
 
 Semantics: a segment is blocked when it meets the open interior of a prism; touching a vertex,
 running along a wall or skimming a roof does not block.
@@ -41,7 +46,6 @@ CONTACT_TOL_M = 1e-6
 _CHOP_MIN_EDGES = 32
 _EDGES_PER_CELL = 8.0
 _MAX_CELLS = 1 << 20
-_CELL_SCALE = 1.0
 # Up to this many segments per call take the plain-Python path (one GEOS predicate per nearby
 # building), unless a segment's box spans more than _SMALL_MAX_CELLS grid cells.
 _SMALL_BATCH = 6
@@ -124,7 +128,7 @@ class PrismSet:
     @classmethod
     def build(cls, polygons, heights_m) -> "PrismSet":
         polys = tuple(polygons)
-        heights = np.asarray(heights_m, dtype=float).reshape(-1)
+        heights = np.array(heights_m, dtype=float).reshape(-1)   # own copy: frozen below
         if len(heights) != len(polys):
             raise ValueError("one height per polygon")
         for p in polys:
@@ -172,8 +176,7 @@ class PrismSet:
             typical = float(np.median(np.maximum(box[:, 2] - box[:, 0], box[:, 3] - box[:, 1])))
         else:
             typical = 1.0
-        cell = max(_CELL_SCALE * max(typical, math.sqrt(area / max(len(pieces), 1))),
-                   math.sqrt(area / _MAX_CELLS),
+        cell = max(typical, math.sqrt(area / max(len(pieces), 1)), math.sqrt(area / _MAX_CELLS),
                    1e-3)
         nx = int(math.ceil(extent[0] / cell)) + 1
         ny = int(math.ceil(extent[1] / cell)) + 1
@@ -192,8 +195,12 @@ class PrismSet:
         order = np.argsort(cells, kind="stable")
         cell_items = items[order]
         cell_start = np.searchsorted(cells[order], np.arange(nx * ny + 1)).astype(np.int64)
-        return cls(polys, heights, parent_a, box, edge_start, np.ascontiguousarray(edges.T),
-                   np.ascontiguousarray(edge_box.T),
+        arrays = [heights, parent_a, box, edge_start, np.ascontiguousarray(edges.T),
+                  np.ascontiguousarray(edge_box.T), cell_start, cell_items]
+        for a in arrays:
+            a.flags.writeable = False      # immutable from the outside, like the World
+        heights, parent_a, box, edge_start, edges_t, edge_box_t, cell_start, cell_items = arrays
+        return cls(polys, heights, parent_a, box, edge_start, edges_t, edge_box_t,
                    float(lo[0]), float(lo[1]), float(cell), nx, ny, cell_start, cell_items)
 
     def __len__(self) -> int:
