@@ -54,6 +54,8 @@ _SMALL_MAX_CELLS = 16
 # row) then stay in the CPU caches and the allocator reuses them; measured 1.5-3x faster than
 # one pass over 200,000 segments.
 _CHUNK = 4096
+# Above this many candidate pairs per segment, test every segment's first pair before the rest.
+_EARLY_OUT_PAIRS_PER_SEGMENT = 1.5
 
 _INTERIORS_MEET = "T********"  # DE-9IM: the interiors of the two geometries intersect
 
@@ -412,6 +414,22 @@ class PrismSet:
         if not keep.any():
             return out
         idx = np.nonzero(keep)[0]
+        if len(idx) > _EARLY_OUT_PAIRS_PER_SEGMENT * len(out) and len(idx) > _SMALL_BATCH:
+            # Long rays meet many buildings and most are blocked by the first one tested:
+            # test each segment's first pair, then the rest only for segments still clear.
+            s_idx = seg[idx]
+            first = np.ones(len(idx), dtype=bool)
+            first[1:] = s_idx[1:] != s_idx[:-1]
+            self._narrow(out, seg, piece, bb, ax, ay, bx, by, idx[first])
+            rest = idx[~first]
+            self._narrow(out, seg, piece, bb, ax, ay, bx, by, rest[~out[seg[rest]]])
+        else:
+            self._narrow(out, seg, piece, bb, ax, ay, bx, by, idx)
+        return out
+
+    def _narrow(self, out, seg, piece, bb, ax, ay, bx, by, idx) -> None:
+        if len(idx) == 0:
+            return
         seg, piece, bb = seg[idx], piece[idx], bb[idx]
         ax, ay, bx, by = ax[idx], ay[idx], bx[idx], by[idx]
         cross, near = self._crossings(piece, ax, ay, bx, by)
@@ -419,8 +437,9 @@ class PrismSet:
         # No crossing and no near contact: the segment lies in one face of the piece's
         # boundary, so it is inside the parent exactly when its midpoint is, and it can only
         # be inside if the piece's box holds all of it.
-        held = ~cross & ~near & (sxlo[idx] >= bb[:, 0]) & (sxhi[idx] <= bb[:, 2]) \
-            & (sylo[idx] >= bb[:, 1]) & (syhi[idx] <= bb[:, 3])
+        held = ~cross & ~near & (np.minimum(ax, bx) >= bb[:, 0]) \
+            & (np.maximum(ax, bx) <= bb[:, 2]) & (np.minimum(ay, by) >= bb[:, 1]) \
+            & (np.maximum(ay, by) <= bb[:, 3])
         held &= ~out[seg]
         if held.any():
             i = np.nonzero(held)[0]
@@ -432,7 +451,6 @@ class PrismSet:
             u = np.nonzero(unsure)[0]
             hit = self._exact(self.parent[piece[u]], ax[u], ay[u], bx[u], by[u])
             out[seg[u[hit]]] = True
-        return out
 
     @cached_property
     def _parents(self) -> np.ndarray:

@@ -357,3 +357,34 @@ def test_exact_contacts_on_a_many_edged_footprint():
     want = ~shapely.relate_pattern(Polygon(disc), shapely.linestrings(
         np.stack([p[:, :2], q[:, :2]], axis=1)), "T********")
     assert (w.los(p, q) == want).all()
+
+
+def exact_camera_oracle(w: World, air: np.ndarray, ground: np.ndarray) -> np.ndarray:
+    """Independent exact reference: per building, clip the ray to the building's height band
+    and ask GEOS whether it meets the footprint's interior."""
+    blocked = np.zeros(len(air), dtype=bool)
+    for poly, h in zip(w.polygons, w.heights_m):
+        f = min(1.0, h / Z)                 # the part of the ray from the ground up to h
+        top = ground + f * (air - ground)
+        lines = shapely.linestrings(np.stack([ground, top], axis=1))
+        blocked |= shapely.relate_pattern(poly, lines, "T********")
+    return ~blocked
+
+
+@pytest.mark.parametrize("side_m", [1000.0, 400.0])
+def test_large_batches_match_an_exact_oracle_in_a_city(side_m):
+    """More segments than one chunk, short (within R) and long (anywhere) rays: the chunked,
+    early-out batch path gives exactly the oracle's answers."""
+    from autonomy.bench.los import grid_city
+
+    rng = np.random.default_rng(int(side_m))
+    w = grid_city(side_m, rng)
+    n = 4500
+    air = rng.uniform(0, side_m, (n, 2))
+    near = air + rng.uniform(-35, 35, (n, 2))
+    far = rng.uniform(0, side_m, (n, 2))
+    ground = np.where((np.arange(n) % 2 == 0)[:, None], near, far)
+    got = w.camera_los(air, ground)
+    want = exact_camera_oracle(w, air, ground)
+    assert 0.1 < want.mean() < 0.9
+    assert (got == want).all()
