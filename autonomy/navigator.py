@@ -42,7 +42,7 @@ from autonomy.choice import candidates, choose, partition, uncertainty
 from autonomy.plan_grid import GridMotionCheck
 from autonomy.rrt import (TURN_FRACTIONS, InterceptPlan, MotionCheck, PlanStatus,
                           WorldMotionCheck, cruise_speed_m_s, is_valid, move_many,
-                          plan_intercept)
+                          plan_intercepts)
 from autonomy.scenario import PlannerSettings
 from autonomy.trajectory import Trajectory
 from autonomy.vehicle import UnicycleCommand, VehicleModel, VehicleState, move
@@ -113,13 +113,14 @@ class NavEvent:
 
 @dataclass(frozen=True)
 class NavigatorStats:
-    plans: int = 0                              # Alg. 1 calls
+    plans: int = 0                              # intercept plans (one per target per call)
     found: int = 0
-    failures: int = 0                           # Alg. 1 calls without an intercept
+    failures: int = 0                           # plans without an intercept
     failed_decisions: int = 0                   # decisions where no candidate had a plan
-    nodes: int = 0                              # tree vertices over all plans
-    plan_times_s: tuple[float, ...] = ()        # per Alg. 1 call
-    decision_times_s: tuple[float, ...] = ()    # per decision: all candidates' plans
+    nodes: int = 0                              # tree vertices grown (each tree once)
+    plan_times_s: tuple[float, ...] = ()        # per plan: time until it was settled
+    decision_times_s: tuple[float, ...] = ()    # per planner call (a decision: all its
+                                                # candidates; a replan: one target)
 
     def p(self, q: float, decisions: bool = False) -> float | None:
         values = self.decision_times_s if decisions else self.plan_times_s
@@ -243,13 +244,8 @@ class Navigator:
                            sorted(open_targets))
         by_id = {t.target_id: t for t in targets}
         began = self.clock()
-        plans = []
-        stats = st.stats
-        for tid in cands:
-            plan = self._plan(own, by_id[tid].trajectory)
-            stats = _count(stats, plan)
-            plans.append(plan)
-        stats = replace(stats, decision_times_s=stats.decision_times_s + (self.clock() - began,))
+        plans = self._plans(own, [by_id[tid].trajectory for tid in cands]) if cands else ()
+        stats = _count(st.stats, plans, self.clock() - began)
         gammas = {tid: uncertainty(t_s, fleet.last_visit_s.get(tid), self.settings)
                   for tid in cands}
         best = choose(plans, gammas, self.settings.policy, self.rng)
@@ -268,17 +264,22 @@ class Navigator:
                        checked_at_s=t_s, stats=stats)
 
     def _plan(self, own: VehicleState, trajectory: Trajectory) -> InterceptPlan:
-        plan = plan_intercept(own, trajectory, self.world, self.model, self.radius_m,
-                              self.settings, self.rng, is_valid=self.check, clock=self.clock,
-                              speed_m_s=self.speed_m_s)
-        if plan.status is PlanStatus.START_INVALID and not isinstance(self.check,
-                                                                      WorldMotionCheck):
+        return self._plans(own, [trajectory])[0]
+
+    def _plans(self, own: VehicleState, trajectories: Sequence[Trajectory]
+               ) -> tuple[InterceptPlan, ...]:
+        """Alg. 1 to every trajectory from the current state, one shared tree."""
+        plans = plan_intercepts(own, trajectories, self.world, self.model, self.radius_m,
+                                self.settings, self.rng, is_valid=self.check, clock=self.clock,
+                                speed_m_s=self.speed_m_s)
+        if plans and plans[0].status is PlanStatus.START_INVALID and not isinstance(
+                self.check, WorldMotionCheck):
             # A fast check is conservative: a start inside its margin (e.g. a scenario start
             # close to a wall) may still be legal. The exact check decides then.
-            plan = plan_intercept(own, trajectory, self.world, self.model, self.radius_m,
-                                  self.settings, self.rng, is_valid=self._exact,
-                                  clock=self.clock, speed_m_s=self.speed_m_s)
-        return plan
+            plans = plan_intercepts(own, trajectories, self.world, self.model, self.radius_m,
+                                    self.settings, self.rng, is_valid=self._exact,
+                                    clock=self.clock, speed_m_s=self.speed_m_s)
+        return plans
 
     def _replan(self, st: NavigatorState, t_s: float, own: VehicleState,
                 by_id: Mapping[int, TargetView], why: str,
@@ -288,8 +289,7 @@ class Navigator:
             return replace(st, mode=Mode.DECIDE, nn=None, plan=None)
         began = self.clock()
         plan = self._plan(own, target.trajectory)
-        stats = _count(st.stats, plan)
-        stats = replace(stats, decision_times_s=stats.decision_times_s + (self.clock() - began,))
+        stats = _count(st.stats, (plan,), self.clock() - began)
         if not plan.found:
             # The NN is out of reach from here: choose afresh (possibly the same one later).
             return replace(st, mode=Mode.DECIDE, nn=None, plan=None, stats=stats)
@@ -430,7 +430,12 @@ def _expected_position(point, t_s: float) -> tuple[float, float]:
     return x, y
 
 
-def _count(stats: NavigatorStats, plan: InterceptPlan) -> NavigatorStats:
-    return replace(stats, plans=stats.plans + 1, found=stats.found + int(plan.found),
-                   failures=stats.failures + int(not plan.found), nodes=stats.nodes + plan.nodes,
-                   plan_times_s=stats.plan_times_s + (plan.plan_time_s,))
+def _count(stats: NavigatorStats, plans: Sequence[InterceptPlan],
+           elapsed_s: float) -> NavigatorStats:
+    """Add one planner call (one tree, one plan per target) to the stats."""
+    found = sum(p.found for p in plans)
+    return replace(stats, plans=stats.plans + len(plans), found=stats.found + found,
+                   failures=stats.failures + len(plans) - found,
+                   nodes=stats.nodes + max((p.nodes for p in plans), default=0),
+                   plan_times_s=stats.plan_times_s + tuple(p.plan_time_s for p in plans),
+                   decision_times_s=stats.decision_times_s + (elapsed_s,))

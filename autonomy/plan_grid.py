@@ -51,7 +51,7 @@ class _Grid:
 class GridMotionCheck:
     """A `autonomy.rrt.MotionCheck` backed by conservative grids of one world (see module)."""
 
-    def __init__(self, world, cell_m: float = 2.0, spacing_m: float = 2.0) -> None:
+    def __init__(self, world, cell_m: float = 1.0, spacing_m: float = 1.0) -> None:
         if cell_m <= 0 or spacing_m <= 0:
             raise ValueError("cell_m and spacing_m must be positive")
         self.world = world

@@ -36,7 +36,7 @@ import enum
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable, Protocol
+from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -60,6 +60,8 @@ CONNECT_STEPS = 80
 CONNECT_CHUNK = 8
 # Steps a pursuit continues inside R, for the camera to see past a wall.
 CONNECT_CLOSE_STEPS = 3
+# Node budget of a tree shared by n targets, in units of max_nodes.
+NODE_BUDGET_SHARE = lambda n: 1.0
 # Probe length for the start check: a point is valid when a zero-length move from it is.
 _PROBE_M = 1e-6
 
@@ -238,9 +240,9 @@ def motion_triangles(x: np.ndarray, y: np.ndarray, th: np.ndarray, v: np.ndarray
 # --- the tree -----------------------------------------------------------------------------
 class _Tree:
     """Vertices as flat arrays: state (x, y, theta), control (v, omega) from the parent,
-    parent index, timestamp k."""
+    parent index, timestamp k; and per target, whether a pursuit already started here."""
 
-    def __init__(self, capacity: int, x0: float, y0: float, th0: float) -> None:
+    def __init__(self, capacity: int, n_targets: int, x0: float, y0: float, th0: float) -> None:
         self.x = np.empty(capacity)
         self.y = np.empty(capacity)
         self.th = np.empty(capacity)
@@ -248,8 +250,7 @@ class _Tree:
         self.w = np.zeros(capacity)
         self.parent = np.full(capacity, -1, dtype=np.int64)
         self.k = np.zeros(capacity, dtype=np.int64)
-        self.connected = np.zeros(capacity, dtype=bool)
-        self.gap_m = np.full(capacity, np.inf)   # distance to the target at the vertex's time
+        self.connected = np.zeros((capacity, n_targets), dtype=bool)
         self.x[0], self.y[0], self.th[0] = x0, y0, th0
         self.n = 1
 
@@ -273,19 +274,34 @@ class _Tree:
         return out[::-1]
 
 
+@dataclass(frozen=True)
+class _Goal:
+    """One target of the search: its trajectory and the predicted positions it may be met at."""
+
+    index: int
+    trajectory: Trajectory
+    goal_xy: np.ndarray       # (G, 2) positions q(t0 + k delta) not provably out of reach
+    box: tuple[float, float, float, float]
+
+
 # --- the verbs of Alg. 1 ----------------------------------------------------------------------
 def sample(rng: np.random.Generator, box: tuple[float, float, float, float],
-           goal_xy: np.ndarray, goal_bias: float, count: int) -> tuple[np.ndarray, np.ndarray]:
+           goals: Sequence[_Goal], goal_bias: float, count: int
+           ) -> tuple[np.ndarray, np.ndarray]:
     """`count` points in the box (east_min, north_min, east_max, north_max); each is, with
-    probability goal_bias, one of the target's predicted positions `goal_xy` instead.
-    Returns (count, 2) points and a (count,) goal mask."""
+    probability goal_bias, a predicted position of one of the open targets instead.
+    Returns (count, 2) points and, per point, the goal's index in `goals` (-1: random)."""
     u = rng.random(count)
     pts = np.column_stack([rng.uniform(box[0], box[2], count),
                            rng.uniform(box[1], box[3], count)])
-    goal = u < goal_bias
-    if goal.any():
-        pts[goal] = goal_xy[rng.integers(0, len(goal_xy), int(goal.sum()))]
-    return pts, goal
+    which = np.full(count, -1, dtype=np.int64)
+    goal = np.flatnonzero(u < goal_bias)
+    if goal.size:
+        which[goal] = rng.integers(0, len(goals), goal.size)
+        for i in goal:
+            g = goals[which[i]].goal_xy
+            pts[i] = g[rng.integers(0, len(g))]
+    return pts, which
 
 
 def sampling_box(area, x0: float, y0: float, goal_xy: np.ndarray
@@ -296,8 +312,15 @@ def sampling_box(area, x0: float, y0: float, goal_xy: np.ndarray
     if FOCUS_MARGIN_M is None:
         return a
     m = FOCUS_MARGIN_M
-    return (max(a[0], min(x0, goal_xy[:, 0].min()) - m), max(a[1], min(y0, goal_xy[:, 1].min()) - m),
-            min(a[2], max(x0, goal_xy[:, 0].max()) + m), min(a[3], max(y0, goal_xy[:, 1].max()) + m))
+    return (max(a[0], min(x0, goal_xy[:, 0].min()) - m),
+            max(a[1], min(y0, goal_xy[:, 1].min()) - m),
+            min(a[2], max(x0, goal_xy[:, 0].max()) + m),
+            min(a[3], max(y0, goal_xy[:, 1].max()) + m))
+
+
+def _union_box(goals: Sequence[_Goal]) -> tuple[float, float, float, float]:
+    return (min(g.box[0] for g in goals), min(g.box[1] for g in goals),
+            max(g.box[2] for g in goals), max(g.box[3] for g in goals))
 
 
 def nearest(tree: _Tree, points: np.ndarray, max_k: int) -> np.ndarray:
@@ -307,7 +330,8 @@ def nearest(tree: _Tree, points: np.ndarray, max_k: int) -> np.ndarray:
     dx = points[:, 0:1] - tree.x[None, :n]
     dy = points[:, 1:2] - tree.y[None, :n]
     d2 = dx * dx + dy * dy
-    d2[:, tree.k[:n] >= max_k] = np.inf
+    if tree.k[n - 1] >= max_k or tree.k[:n].max() >= max_k:
+        d2[:, tree.k[:n] >= max_k] = np.inf
     return np.argmin(d2, axis=1)
 
 
@@ -360,15 +384,10 @@ def is_valid(check: MotionCheck, x: np.ndarray, y: np.ndarray, th: np.ndarray, v
 
 
 def reached(world, target: Trajectory, radius_m: float, t0_s: float, dt_s: float,
-            x: np.ndarray, y: np.ndarray, k: np.ndarray, *, gap_out: np.ndarray | None = None,
-            gap_idx: np.ndarray | None = None) -> np.ndarray:
-    """Termination test of Alg. 1 for vertices (x, y, k): d(t0 + k delta) <= R and camera LoS.
-    The distances d are also written to gap_out[gap_idx] when given."""
+            x: np.ndarray, y: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Termination test of Alg. 1 for vertices (x, y, k): d(t0 + k delta) <= R and camera LoS."""
     q = target.positions(t0_s + k * dt_s)
-    gap = np.hypot(x - q[:, 0], y - q[:, 1])
-    if gap_out is not None:
-        gap_out[gap_idx] = gap
-    close = gap <= radius_m
+    close = np.hypot(x - q[:, 0], y - q[:, 1]) <= radius_m
     out = np.zeros(len(x), dtype=bool)
     idx = np.flatnonzero(close)
     if idx.size:
@@ -386,80 +405,116 @@ def plan_intercept(start: VehicleState, target: Trajectory, world, model: Vehicl
 
     `is_valid` replaces the default `WorldMotionCheck(world)` (e.g. to add other UAVs' paths);
     `clock` is read only for the deadline and the reported plan time."""
+    return plan_intercepts(start, (target,), world, model, radius_m, settings, rng,
+                           is_valid=is_valid, clock=clock, speed_m_s=speed_m_s,
+                           batch_size=batch_size)[0]
+
+
+def plan_intercepts(start: VehicleState, targets: Sequence[Trajectory], world,
+                    model: VehicleModel, radius_m: float, settings: PlannerSettings,
+                    rng: np.random.Generator, *, is_valid: MotionCheck | None = None,
+                    clock: Callable[[], float] = time.perf_counter,
+                    speed_m_s: float | None = None, batch_size: int = 32
+                    ) -> tuple[InterceptPlan, ...]:
+    """Alg. 1 for several targets from one start, as Alg. 2 needs: one tree rooted at x(t0)
+    grows (goal samples biased toward every target not yet reached) until each target is
+    reached or the budgets run out. The motions' validity does not depend on the target, so a
+    single tree serves all of them; each plan is the tree's branch to its target's first
+    intercept vertex. Budgets scale with the number of targets: max_nodes and deadline_s each
+    per target. A plan's `nodes` and `plan_time_s` are the tree's size and the elapsed time when
+    that plan was settled."""
     began = clock()
+    n_t = len(targets)
     check = is_valid if is_valid is not None else WorldMotionCheck(world)
     dt = float(settings.step_s)
     t0 = float(start.t_s)
     max_k = max(1, int(math.floor(settings.horizon_s / dt + 1e-9)))
     v_cmd = float(speed_m_s) if speed_m_s is not None else cruise_speed_m_s(model, settings)
     v_cmd = min(abs(v_cmd), model.max_speed_m_s)
-    w_max = model.max_yaw_rate_rad_s
-    controls = Controls.build(v_cmd, w_max, dt)
+    controls = Controls.build(v_cmd, model.max_yaw_rate_rad_s, dt)
+    node_budget = max(2, int(settings.max_nodes * NODE_BUDGET_SHARE(n_t)))
+    deadline_s = settings.deadline_s * max(1, n_t)
+    results: list[InterceptPlan | None] = [None] * n_t
 
-    def result(status: PlanStatus, reason: str, path=(), length=0.0, t_hit=None,
-               nodes=1) -> InterceptPlan:
-        return InterceptPlan(status, target.target_id, tuple(path), float(length), t_hit, nodes,
-                             clock() - began, reason, dt)
+    def fail(j: int, status: PlanStatus, reason: str, nodes: int) -> None:
+        results[j] = InterceptPlan(status, targets[j].target_id, (), 0.0, None, nodes,
+                                   clock() - began, reason, dt)
 
     x0, y0, th0 = float(start.east_m), float(start.north_m), float(start.heading_rad)
     p0 = np.array([[x0, y0]])
     if not bool(check(p0, p0 + _PROBE_M, np.array([t0]))[0]):
-        return result(PlanStatus.START_INVALID,
-                      "start is outside D, inside a building's safety zone or in shadow")
-    tree = _Tree(max(2, int(settings.max_nodes)), x0, y0, th0)
-    if reached(world, target, radius_m, t0, dt, np.array([x0]), np.array([y0]),
-               np.array([0]), gap_out=tree.gap_m, gap_idx=np.array([0]))[0]:
-        return _found(tree, 0, t0, dt, target, began, clock)
-
-    # Steps at which the target is not provably out of reach: the goal samples.
+        for j in range(n_t):
+            fail(j, PlanStatus.START_INVALID,
+                 "start is outside D, inside a building's safety zone or in shadow", 1)
+        return tuple(results)
+    tree = _Tree(node_budget, n_t, x0, y0, th0)
     ks = np.arange(max_k + 1)
-    q_all = target.positions(t0 + ks * dt)
-    reachable = np.hypot(q_all[:, 0] - x0, q_all[:, 1] - y0) <= v_cmd * ks * dt + radius_m
-    if not reachable.any():
-        return result(PlanStatus.NO_TARGET_IN_HORIZON,
-                      f"the target stays farther than v*t + R within the {settings.horizon_s:g} s"
-                      " horizon")
-    goal_xy = q_all[reachable]
-    box = sampling_box(world.area, x0, y0, goal_xy)
+    goals: list[_Goal] = []
+    for j, tr in enumerate(targets):
+        if reached(world, tr, radius_m, t0, dt, p0[:, 0], p0[:, 1], np.array([0]))[0]:
+            results[j] = _found(tree, 0, t0, dt, tr, clock() - began)
+            continue
+        # Steps at which the target is not provably out of reach: its goal samples.
+        q_all = tr.positions(t0 + ks * dt)
+        reachable = np.hypot(q_all[:, 0] - x0, q_all[:, 1] - y0) <= v_cmd * ks * dt + radius_m
+        if not reachable.any():
+            fail(j, PlanStatus.NO_TARGET_IN_HORIZON,
+                 f"the target stays farther than v*t + R within the {settings.horizon_s:g} s "
+                 "horizon", 1)
+            continue
+        goal_xy = q_all[reachable]
+        goals.append(_Goal(j, tr, goal_xy, sampling_box(world.area, x0, y0, goal_xy)))
 
-    while True:
+    while goals:
         if tree.full:
-            return result(PlanStatus.NODE_BUDGET,
-                          f"no intercept within {settings.max_nodes} nodes", nodes=tree.n)
-        if clock() - began > settings.deadline_s:
-            return result(PlanStatus.DEADLINE,
-                          f"no intercept within the {settings.deadline_s:g} s deadline",
-                          nodes=tree.n)
-        points, goal = sample(rng, box, goal_xy, settings.goal_bias, batch_size)
-        growable = tree.k[:tree.n] < max_k
-        if not growable.any():
-            return result(PlanStatus.NO_TARGET_IN_HORIZON,
-                          "every branch reached the horizon without an intercept", nodes=tree.n)
+            for g in goals:
+                fail(g.index, PlanStatus.NODE_BUDGET,
+                     f"no intercept within {node_budget} nodes", tree.n)
+            break
+        if clock() - began > deadline_s:
+            for g in goals:
+                fail(g.index, PlanStatus.DEADLINE,
+                     f"no intercept within the {deadline_s:g} s deadline", tree.n)
+            break
+        if (tree.k[:tree.n] >= max_k).all():
+            for g in goals:
+                fail(g.index, PlanStatus.NO_TARGET_IN_HORIZON,
+                     "every branch reached the horizon without an intercept", tree.n)
+            break
+        points, which = sample(rng, _union_box(goals), goals, settings.goal_bias, batch_size)
         parents = nearest(tree, points, max_k)
-        # A goal sample is pursued from its nearest vertex, once per vertex (the pursuit from
-        # a vertex is deterministic); otherwise it is an ordinary sample.
-        pursue = goal & ~tree.connected[parents]
-        hit = _extend(tree, parents[~pursue], points[~pursue], controls, dt, t0, max_k,
-                      check, world, target, radius_m)
-        if hit is None:
-            for parent in np.unique(parents[pursue]):
-                hit = _connect(tree, int(parent), controls, dt, t0, max_k, check, world,
-                               target, radius_m)
-                if hit is not None or tree.full:
-                    break
-        if hit is not None:
-            return _found(tree, hit, t0, dt, target, began, clock)
+        # A goal sample is pursued from its nearest vertex, once per (vertex, target): the
+        # pursuit is deterministic. Otherwise it is an ordinary sample.
+        pursue = which >= 0
+        pursue[pursue] = ~tree.connected[parents[pursue],
+                                         [goals[w].index for w in which[pursue]]]
+        added = _extend(tree, parents[~pursue], points[~pursue], controls, dt, t0, max_k, check)
+        hits = _reached_by(tree, added, goals, t0, dt, world, radius_m)
+        for i in np.flatnonzero(pursue):
+            if tree.full:
+                break
+            g = goals[which[i]]
+            if g.index in hits or tree.connected[parents[i], g.index]:
+                continue
+            leaf = _connect(tree, int(parents[i]), g, controls, dt, t0, max_k, check, world,
+                            radius_m)
+            if leaf is not None:
+                hits[g.index] = leaf
+        if hits:
+            for j, leaf in hits.items():
+                results[j] = _found(tree, leaf, t0, dt, targets[j], clock() - began)
+            goals = [g for g in goals if g.index not in hits]
+    return tuple(results)
 
 
 def _extend(tree: _Tree, parents: np.ndarray, points: np.ndarray, controls: Controls,
-            dt: float, t0: float, max_k: int, check: MotionCheck, world,
-            target: Trajectory, radius_m: float) -> int | None:
+            dt: float, t0: float, max_k: int, check: MotionCheck) -> list[int]:
     """RRT steps for each (parent, sample): steer, and keep steering toward the same sample for
     up to EXTEND_STEPS steps (until within one step of it), check every motion, add each valid
-    prefix. Returns a reached vertex or None."""
+    prefix. Returns the added vertices."""
     m = len(parents)
     if m == 0:
-        return None
+        return []
     x, y, th = tree.x[parents], tree.y[parents], tree.th[parents]
     k = tree.k[parents]
     reach2 = (np.abs(controls.speed_m_s).max() * dt) ** 2
@@ -503,18 +558,19 @@ def _extend(tree: _Tree, parents: np.ndarray, points: np.ndarray, controls: Cont
             pth = wrap_angle(pth)
             prev = tree.add(px, py, pth, vv, ww, prev)
             added.append(prev)
-    return _first_reached(tree, added, t0, dt, world, target, radius_m)
+    return added
 
 
-def _connect(tree: _Tree, parent: int, controls: Controls, dt: float, t0: float,
-             max_k: int, check: MotionCheck, world, target: Trajectory,
-             radius_m: float) -> int | None:
-    """Greedy pursuit from `parent` toward the target's position at the end of each step, in
-    chunks; the valid prefix joins the tree. The pursuit from a vertex is deterministic, so the
-    tree marks every vertex it started from or passed through as connected."""
+def _connect(tree: _Tree, parent: int, goal: _Goal, controls: Controls, dt: float, t0: float,
+             max_k: int, check: MotionCheck, world, radius_m: float) -> int | None:
+    """Greedy pursuit of `goal` from `parent`, toward the target's position at the end of each
+    step, in chunks; the valid prefix joins the tree. The pursuit from a vertex is
+    deterministic, so every vertex it starts from or passes through is marked connected for
+    this target. Returns the vertex that reached the target, or None."""
     x, y, th = float(tree.x[parent]), float(tree.y[parent]), float(tree.th[parent])
     k = int(tree.k[parent])
-    tree.connected[parent] = True
+    col = goal.index
+    tree.connected[parent, col] = True
     budget = min(CONNECT_STEPS, max_k - k)
     prev = parent
     close_for = 0
@@ -522,7 +578,7 @@ def _connect(tree: _Tree, parent: int, controls: Controls, dt: float, t0: float,
     r2 = radius_m * radius_m
     while budget > 0 and not tree.full:
         n = min(CONNECT_CHUNK, budget, len(tree.x) - tree.n)
-        q = target.positions(t0 + (k + 1 + np.arange(n)) * dt).tolist()
+        q = goal.trajectory.positions(t0 + (k + 1 + np.arange(n)) * dt).tolist()
         rx, ry, rth, rc = [], [], [], []
         for j in range(n):
             c, s_ = math.cos(th), math.sin(th)
@@ -557,11 +613,11 @@ def _connect(tree: _Tree, parent: int, controls: Controls, dt: float, t0: float,
             px, py, pth = move(px, py, pth, vv, ww, dt)
             pth = wrap_angle(pth)
             prev = tree.add(px, py, pth, vv, ww, prev)
-            tree.connected[prev] = True
+            tree.connected[prev, col] = True
             added.append(prev)
-        hit = _first_reached(tree, added, t0, dt, world, target, radius_m)
-        if hit is not None or keep < m or close_for >= CONNECT_CLOSE_STEPS:
-            return hit
+        hit = _reached_by(tree, added, [goal], t0, dt, world, radius_m)
+        if hit or keep < m or close_for >= CONNECT_CLOSE_STEPS:
+            return hit.get(col)
         # Continue from the exact vertex, not the rollout's estimate.
         x, y, th = px, py, pth
         k += m
@@ -569,21 +625,38 @@ def _connect(tree: _Tree, parent: int, controls: Controls, dt: float, t0: float,
     return None
 
 
-def _first_reached(tree: _Tree, added: list[int], t0: float, dt: float, world,
-                   target: Trajectory, radius_m: float) -> int | None:
-    if not added:
-        return None
+def _reached_by(tree: _Tree, added: list[int], goals: Sequence[_Goal], t0: float, dt: float,
+                world, radius_m: float) -> dict[int, int]:
+    """Target index -> the earliest added vertex that reaches it (targets not reached are
+    absent). All (vertex, target) pairs within R share one LoS query."""
+    if not added or not goals:
+        return {}
     idx = np.array(added)
-    hits = reached(world, target, radius_m, t0, dt, tree.x[idx], tree.y[idx], tree.k[idx],
-                   gap_out=tree.gap_m, gap_idx=idx)
-    if not hits.any():
-        return None
-    cand = idx[hits]
-    return int(cand[np.argmin(tree.k[cand])])
+    t = t0 + tree.k[idx] * dt
+    xs, ys = tree.x[idx], tree.y[idx]
+    pair_v, pair_g, pair_q = [], [], []
+    for gi, g in enumerate(goals):
+        q = g.trajectory.positions(t)
+        close = np.flatnonzero(np.hypot(xs - q[:, 0], ys - q[:, 1]) <= radius_m)
+        if close.size:
+            pair_v.append(close)
+            pair_g.append(np.full(close.size, gi))
+            pair_q.append(q[close])
+    if not pair_v:
+        return {}
+    pv, pg, pq = np.concatenate(pair_v), np.concatenate(pair_g), np.concatenate(pair_q)
+    seen = world.camera_los(np.column_stack([xs[pv], ys[pv]]), pq)
+    hits: dict[int, int] = {}
+    for v_i, g_i in zip(pv[seen], pg[seen]):
+        j = goals[g_i].index
+        leaf = int(idx[v_i])
+        if j not in hits or tree.k[leaf] < tree.k[hits[j]]:
+            hits[j] = leaf
+    return hits
 
 
-def _found(tree: _Tree, leaf: int, t0: float, dt: float, target: Trajectory, began: float,
-           clock: Callable[[], float]) -> InterceptPlan:
+def _found(tree: _Tree, leaf: int, t0: float, dt: float, target: Trajectory,
+           elapsed_s: float) -> InterceptPlan:
     branch = tree.branch(leaf)
     points = []
     for j, i in enumerate(branch):
@@ -595,5 +668,5 @@ def _found(tree: _Tree, leaf: int, t0: float, dt: float, target: Trajectory, beg
     length = sum(abs(p.speed_m_s) * dt for p in points)
     k_hit = int(tree.k[leaf])
     return InterceptPlan(PlanStatus.FOUND, target.target_id, tuple(points), length,
-                         t0 + k_hit * dt, tree.n, clock() - began,
+                         t0 + k_hit * dt, tree.n, elapsed_s,
                          f"intercept after {k_hit} steps", dt)

@@ -17,7 +17,7 @@ import numpy as np
 
 import autonomy
 from autonomy.plan_grid import GridMotionCheck
-from autonomy.rrt import PlanStatus, plan_intercept
+from autonomy.rrt import PlanStatus, plan_intercept, plan_intercepts
 from autonomy.trajectory import Trajectory
 from autonomy.vehicle import VehicleModel, VehicleState
 from autonomy.world import World
@@ -73,31 +73,38 @@ def run(quick: bool) -> list[str]:
         rng = np.random.default_rng(12345)
         poses = _poses(world, check, rng, n_decisions,
                        max(0.0, scenario.duration_s - settings.horizon_s), scenario.altitude_m)
-        decision_s, plan_s, nodes, statuses = [], [], [], []
-        for pose in poses:
-            t0 = time.perf_counter()
-            for tr in trajectories:
-                plan = plan_intercept(pose, tr, world, model, spec.footprint_radius_m, settings,
-                                      rng, is_valid=check)
-                plan_s.append(plan.plan_time_s)
-                nodes.append(plan.nodes)
-                statuses.append(plan.status)
-            decision_s.append(time.perf_counter() - t0)
-        p50, p95 = np.percentile(decision_s, [50, 95])
-        found = sum(s is PlanStatus.FOUND for s in statuses)
-        counts = {s.value: statuses.count(s) for s in PlanStatus if statuses.count(s)}
-        verdict = "met" if p50 <= GOAL_P50_S and p95 <= GOAL_P95_S else "MISSED"
-        lines.append(
-            f"planner {scenario.name}: {len(trajectories)} targets x {len(poses)} decisions, "
-            f"V {spec.max_speed_m_s:g} m/s, speed policy {settings.speed_policy}: "
-            f"all-{len(trajectories)}-targets decision p50 {1e3 * p50:.1f} ms, "
-            f"p95 {1e3 * p95:.1f} ms (goal p50 <= {1e3 * GOAL_P50_S:.0f}, "
-            f"p95 <= {1e3 * GOAL_P95_S:.0f} ms: {verdict})")
-        lines.append(
-            f"  per plan p50 {1e3 * np.percentile(plan_s, 50):.1f} ms, "
-            f"p95 {1e3 * np.percentile(plan_s, 95):.1f} ms, max {1e3 * max(plan_s):.0f} ms; "
-            f"nodes p50 {np.percentile(nodes, 50):.0f}, p95 {np.percentile(nodes, 95):.0f}; "
-            f"found {found}/{len(statuses)} ({100.0 * found / len(statuses):.1f} %) {counts}")
+        lines.append(f"planner {scenario.name}: {len(trajectories)} targets x {len(poses)} "
+                     f"decisions, V {spec.max_speed_m_s:g} m/s, speed policy "
+                     f"{settings.speed_policy}")
+        for label, shared in (("one shared tree (what the navigator runs)", True),
+                              ("one tree per target", False)):
+            wall_s, cpu_s, nodes, statuses = [], [], [], []
+            for pose in poses:
+                w0, c0 = time.perf_counter(), time.process_time()
+                if shared:
+                    plans = plan_intercepts(pose, trajectories, world, model,
+                                            spec.footprint_radius_m, settings, rng,
+                                            is_valid=check)
+                    nodes.append(max(p.nodes for p in plans))
+                else:
+                    plans = [plan_intercept(pose, tr, world, model, spec.footprint_radius_m,
+                                            settings, rng, is_valid=check)
+                             for tr in trajectories]
+                    nodes.append(sum(p.nodes for p in plans))
+                wall_s.append(time.perf_counter() - w0)
+                cpu_s.append(time.process_time() - c0)
+                statuses.extend(p.status for p in plans)
+            p50, p95 = np.percentile(wall_s, [50, 95])
+            c50, c95 = np.percentile(cpu_s, [50, 95])
+            found = sum(s is PlanStatus.FOUND for s in statuses)
+            counts = {s.value: statuses.count(s) for s in PlanStatus if statuses.count(s)}
+            verdict = "met" if p50 <= GOAL_P50_S and p95 <= GOAL_P95_S else "MISSED"
+            lines.append(
+                f"  {label}: all {len(trajectories)} plans of a decision p50 {1e3 * p50:.1f} ms,"
+                f" p95 {1e3 * p95:.1f} ms wall (CPU {1e3 * c50:.1f} / {1e3 * c95:.1f} ms; goal"
+                f" p50 <= {1e3 * GOAL_P50_S:.0f}, p95 <= {1e3 * GOAL_P95_S:.0f} ms: {verdict});"
+                f" nodes per decision p50 {np.percentile(nodes, 50):.0f}; found {found}/"
+                f"{len(statuses)} ({100.0 * found / len(statuses):.1f} %) {counts}")
         lines.append(f"  occupancy grid ({check.cell_m:g} m cells, margin "
                      f"{check.margin_m:.2f} m): built once per sun state in {1e3 * grid_s:.0f} ms")
     return lines
