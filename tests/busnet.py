@@ -49,7 +49,7 @@ class Peer:
 
     def __init__(self, fleet: str, uav_id: int, epoch: float, *, listen: int | None = None,
                  connect: int | None = None, visits: tuple[str, ...] = (),
-                 exit_after_s: float | None = None):
+                 exit_after_s: float | None = None, rate_hz: float | None = None):
         cmd = [sys.executable, str(PEER_SCRIPT), "--config", str(SITL_CONFIG), "--fleet", fleet,
                "--uav-id", str(uav_id), "--epoch", repr(epoch)]
         # An empty list overrides the file's defaults, so pass both, possibly empty.
@@ -60,6 +60,8 @@ class Peer:
             cmd += ["--visit", v]
         if exit_after_s is not None:
             cmd += ["--exit-after", str(exit_after_s)]
+        if rate_hz is not None:
+            cmd += ["--rate-hz", str(rate_hz)]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                      text=True)
         self._lines: queue.Queue[str] = queue.Queue()
