@@ -11,8 +11,8 @@ import pytest
 
 from autonomy.bench.city import street_city
 from autonomy.plan_grid import GridMotionCheck
-from autonomy.rrt import (InterceptPlan, PlanStatus, WorldMotionCheck, motion_triangles,
-                          move_many, plan_intercept)
+from autonomy.rrt import (InterceptPlan, PlanStatus, WorldMotionCheck, is_valid,
+                          motion_triangles, move_many, plan_intercept, plan_intercepts)
 from autonomy.scenario import (Area, Building, GeoOrigin, PlannerSettings, Scenario, SunSpec,
                                SunState, TargetSpec, Waypoint)
 from autonomy.trajectory import Trajectory
@@ -281,8 +281,33 @@ def test_grid_check_is_conservative():
     x, y = rng.uniform(0, 600, m), rng.uniform(0, 600, m)
     th = rng.uniform(-math.pi, math.pi, m)
     v, w = rng.choice([-10.0, 10.0], m), rng.choice([-0.5, -0.25, 0.0, 0.25, 0.5], m)
-    from autonomy.rrt import is_valid
     g = is_valid(grid, x, y, th, v, w, np.zeros(m), 1.0)
     e = is_valid(exact, x, y, th, v, w, np.zeros(m), 1.0)
     assert not (g & ~e).any(), "grid said valid where the exact check did not"
     assert g.sum() >= 0.7 * e.sum(), "grid far too pessimistic"
+
+
+def test_one_shared_tree_plans_every_target_legally():
+    rng = np.random.default_rng(21)
+    sc = street_city(rng, size_m=600.0, blocks=5, n_targets=4)
+    world = World.from_scenario(sc)
+    grid = GridMotionCheck(world)
+    trajs = [Trajectory.from_spec(t) for t in sc.targets]
+    start = valid_start(world, rng, 30.0, grid)
+    plans = plan_intercepts(start, trajs, world, model_for(), R, SETTINGS,
+                            np.random.default_rng(2), is_valid=grid)
+    again = plan_intercepts(start, trajs, world, model_for(), R, SETTINGS,
+                            np.random.default_rng(2), is_valid=grid)
+    assert [p.path for p in plans] == [p.path for p in again]
+    assert [p.target_id for p in plans] == [t.target_id for t in trajs]
+    assert sum(p.found for p in plans) >= 3
+    for plan, target in zip(plans, trajs):
+        if plan.found:
+            assert_reaches(plan, resimulate(plan, world, model_for(), start, target), world,
+                           target)
+    # The tree only grows: a plan settled later saw at least as many vertices.
+    order = sorted((p for p in plans if p.found), key=lambda p: p.plan_time_s)
+    assert [p.nodes for p in order] == sorted(p.nodes for p in order)
+    shaded = plan_intercepts(VehicleState(0.0, -10.0, 0.0, Z, 0.0), trajs, world, model_for(),
+                             R, SETTINGS, np.random.default_rng(2))
+    assert all(p.status is PlanStatus.START_INVALID for p in shaded)
