@@ -100,6 +100,9 @@ SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR
            | mavlink.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
            | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
            | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY)
+# ArduPilot sets the geofence health bit whenever no fence is breached (here: no fence at all);
+# ground stations read a cleared bit as a breach.
+HEALTHY = SENSORS | mavlink.MAV_SYS_STATUS_GEOFENCE
 CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
@@ -293,7 +296,7 @@ class Encoder:
         self.frames_sent = 0
         self._hb = mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0, 3)
-        self._sys = mavlink.MAVLink_sys_status_message(SENSORS, SENSORS, SENSORS, 0, 0, 0, 0,
+        self._sys = mavlink.MAVLink_sys_status_message(SENSORS, SENSORS, HEALTHY, 0, 0, 0, 0,
                                                        0, 0, 0, 0, 0, 0, 0, 0, 0)
         self._time = mavlink.MAVLink_system_time_message(0, 0)
         self._gps = mavlink.MAVLink_gps_raw_int_message(0, 3, 0, 0, 0, 100, 100, 0, 0, 12,
@@ -348,7 +351,7 @@ class Encoder:
     def _sys_status(self, s: Snapshot) -> bytes:
         m = self._sys
         b = s.battery
-        healthy = SENSORS if b.remaining_pct > 0.0 else SENSORS & ~mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+        healthy = HEALTHY if b.remaining_pct > 0.0 else HEALTHY & ~mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
         m.onboard_control_sensors_health = healthy
         m.voltage_battery = _clamp_int(b.voltage_v * 1000.0, 0, UINT16_MAX - 1)
         m.current_battery = _clamp_int(b.current_a * 100.0, -INT16_MAX, INT16_MAX)
