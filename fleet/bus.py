@@ -52,6 +52,10 @@ class BusConfig:
     freshness: Freshness = field(default_factory=Freshness)
     visit_merge_gap_s: float = 0.0
     sync_timeout_s: float = 2.0
+    # Bounded memory whatever peers send: at most this many distinct UAV ids and target ids
+    # are tracked; samples introducing more are refused (`over_capacity`).
+    max_uavs: int = 256
+    max_targets: int = 4096
 
     def zenoh_config(self) -> zenoh.Config:
         path = Path(self.zenoh_config_file)
@@ -357,10 +361,23 @@ class FleetBus:
             return
         self._apply(payload)
 
+    def _over_capacity(self, payload: Payload) -> bool:
+        if isinstance(payload, (UavState, Claim)):
+            table: Mapping = self._states if isinstance(payload, UavState) else self._claims
+            return payload.uav_id not in table and len(table) >= self.config.max_uavs
+        if isinstance(payload, TargetState):
+            return (payload.target_id not in self._targets
+                    and len(self._targets) >= self.config.max_targets)
+        return (payload.target_id not in self._ledger.target_ids
+                and len(self._ledger.target_ids) >= self.config.max_targets)
+
     def _apply(self, payload: Payload) -> None:
         callback: Callable | None = None
         arg: object = payload
         with self._lock:
+            if self._over_capacity(payload):
+                self._counter.add(RejectReason.OVER_CAPACITY, f"{type(payload).__name__}")
+                return
             self._accepted += 1
             if isinstance(payload, UavState):
                 previous = self._states.get(payload.uav_id)
@@ -400,6 +417,9 @@ class FleetBus:
             return
         alive = sample.kind == zenoh.SampleKind.PUT
         with self._lock:
+            if alive and uav_id not in self._alive and len(self._alive) >= self.config.max_uavs:
+                self._counter.add(RejectReason.OVER_CAPACITY, f"liveliness {key[:100]}")
+                return
             changed = (uav_id in self._alive) != alive
             (self._alive.add if alive else self._alive.discard)(uav_id)
         if changed and self._handlers.on_presence is not None:

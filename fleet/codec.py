@@ -45,6 +45,7 @@ class RejectReason(Enum):
     SPOOFED = "spoofed"                  # id in the payload is not the id in the sender's key
     STALE = "stale"                      # older than the freshness limit
     FUTURE = "future"                    # dated ahead of the receiver's clock
+    OVER_CAPACITY = "over_capacity"      # valid, but a new UAV/target id beyond the bus's cap
     HANDLER_ERROR = "handler_error"      # accepted, but the application's callback raised
 
 

@@ -250,3 +250,33 @@ def test_conflicting_claims_are_counted_and_resolved_among_live_uavs():
             assert bus.claim_resolution().holder(7) == 4
         finally:
             raw.close()
+
+
+def test_ids_beyond_the_configured_capacity_are_refused_not_stored():
+    fleet, port, epoch = fleet_name(), free_port(), time.time()
+    now = lambda: time.time() - epoch  # noqa: E731
+    config = BusConfig(SITL_CONFIG, fleet=fleet, listen=(endpoint(port),), connect=(),
+                       max_uavs=2, max_targets=1)
+    with FleetBus(config, ObserverRole(), now_s=now) as bus:
+        raw = raw_session(port)
+        try:
+            wait_subscribed(raw, keys.uav_state(fleet, 1))
+            block = zenoh.CongestionControl.BLOCK
+            for uav in (1, 2, 3):
+                raw.put(keys.uav_state(fleet, uav), codec.encode(uav_state(uav, now())),
+                        congestion_control=block)
+            for target in (1, 2):
+                raw.put(keys.visit(fleet, 1, target), codec.encode(VisitEvent(1, target, 0, 1)),
+                        congestion_control=block)
+            tokens = [raw.liveliness().declare_token(keys.alive_uav(fleet, u)) for u in (1, 2, 3)]
+            wait_for(lambda: bus.rejections()[RejectReason.OVER_CAPACITY] == 3, 5.0)
+            assert set(bus.uav_states()) == {1, 2}
+            assert bus.ledger.target_ids == (1,)
+            assert len(bus.alive_uavs()) == 2
+            # Known ids still update.
+            raw.put(keys.uav_state(fleet, 1), codec.encode(uav_state(1, now() + 0.5)),
+                    congestion_control=block)
+            wait_for(lambda: bus.uav_states()[1].t_s > bus.uav_states()[2].t_s, 5.0)
+            del tokens
+        finally:
+            raw.close()

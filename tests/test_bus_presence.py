@@ -22,7 +22,8 @@ def test_dead_or_hung_uav_leaves_within_the_lease_and_a_resumed_one_rejoins():
     config = BusConfig(SITL_CONFIG, fleet=fleet, listen=(endpoint(port),), connect=())
     with FleetBus(config, ObserverRole(), now_s=lambda: time.time() - epoch,
                   handlers=handlers) as bus:
-        killed, hung = Peer(fleet, 1, epoch, connect=port), Peer(fleet, 2, epoch, connect=port)
+        killed = Peer(fleet, 1, epoch, connect=port)
+        hung = Peer(fleet, 2, epoch, connect=port, visits=("6:0.0:0.5",))
         try:
             killed.wait_ready()
             hung.wait_ready()
@@ -46,6 +47,9 @@ def test_dead_or_hung_uav_leaves_within_the_lease_and_a_resumed_one_rejoins():
             rejoin_s = wait_for(lambda: 2 in bus.alive_uavs(), 10.0)
             wait_for(lambda: bus.uav_states()[2].t_s > time.time() - epoch - 1.0, 5.0)
             assert bus.alive_uavs() == {2}
+            # It re-announces its visit after resuming: still one visit on record.
+            assert len(bus.ledger.visits(6)) == 1
+            assert sum(bus.rejections().values()) == 0
             print(f"\npresence: kill -9 detected in {kill_detect_s:.3f} s, SIGSTOP in "
                   f"{stop_detect_s:.3f} s (lease {LEASE_S} s), SIGCONT rejoined in "
                   f"{rejoin_s:.3f} s")
