@@ -523,6 +523,9 @@ class PrismSet:
         out = np.zeros(n, dtype=bool)
         if n == 0 or len(self.polygons) == 0:
             return out
+        if n <= _SMALL_BATCH:
+            return np.array([self._one_inside(*xyz[i].tolist(), closed=closed)
+                             for i in range(n)], dtype=bool)
         if n > _CHUNK:
             for i in range(0, n, _CHUNK):
                 out[i:i + _CHUNK] = self.points_inside(xyz[i:i + _CHUNK], closed=closed)
@@ -552,6 +555,31 @@ class PrismSet:
         hit = test(self._parents[parent[i]], xp[i], yp[i])
         out[pt[i[hit]]] = True
         return out
+
+    def _one_inside(self, x: float, y: float, z: float, *, closed: bool) -> bool:
+        """One point, plain Python: the simulator asks for its few UAVs every step."""
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            return False
+        tol = CONTACT_TOL_M
+        ix = math.floor((x - self.grid_x0_m) / self.cell_m)
+        iy = math.floor((y - self.grid_y0_m) / self.cell_m)
+        if not (0 <= ix < self.nx and 0 <= iy < self.ny):
+            # The grid covers every piece's box, but a point within tol of the grid's edge
+            # may still sit on a piece's boundary.
+            ix = min(max(ix, 0), self.nx - 1)
+            iy = min(max(iy, 0), self.ny - 1)
+        cell = iy * self.nx + ix
+        test = shapely.intersects_xy if closed else shapely.contains_xy
+        for k in self.cell_items[self.cell_start[cell]:self.cell_start[cell + 1]].tolist():
+            parent = int(self.parent[k])
+            h = self._heights[parent]
+            if not ((0.0 <= z <= h) if closed else (0.0 < z < h)):
+                continue
+            b = self.box[k]
+            if b[0] - tol <= x <= b[2] + tol and b[1] - tol <= y <= b[3] + tol \
+                    and test(self.polygons[parent], x, y):
+                return True
+        return False
 
     def point_in_interior(self, x: float, y: float) -> bool:
         """One 2D point strictly inside some polygon: a low-overhead scalar path."""

@@ -105,8 +105,11 @@ def test_line_through_a_courtyard_is_not_blocked():
     assert los_both(w, (12, 20, 10), (28, 20, 10))
     assert not los_both(w, (12, 20, 10), (35, 20, 10))
     # Inside tests see the hole too.
-    assert w.inside_building([[5, 5, 10], [20, 20, 10], [5, 5, 100], [5, 5, 101]]).tolist() \
-        == [True, False, True, False]
+    probe = [[5, 5, 10], [20, 20, 10], [5, 5, 100], [5, 5, 101], [0, 0, 0], [10, 20, 5],
+             [40, 20, 5], [41, 20, 5]]
+    want = [True, False, True, False, True, True, True, False]   # walls and corners count
+    assert w.inside_building(probe).tolist() == want
+    assert [bool(w.inside_building(p)[0]) for p in probe] == want
 
 
 def test_batches_shapes_and_bad_numbers(block):
@@ -328,11 +331,12 @@ def test_shadows_match_brute_force_sun_rays(buildings, az_deg, el_deg, segs):
 def test_inside_building_matches_shapely(buildings, pts):
     w = world(buildings)
     xyz = np.array(pts)
-    got = w.inside_building(xyz)
+    batched = w.inside_building(np.tile(xyz, (8, 1)))[:len(xyz)]
+    single = [w.inside_building(xyz[i])[0] for i in range(len(xyz))]
     for i, (x, y, z) in enumerate(pts):
         want = any(poly.covers(Point(x, y)) and 0 <= z <= b.height_m
                    for poly, b in zip(w.polygons, w.buildings))
-        assert got[i] == want
+        assert batched[i] == want and single[i] == want
 
 
 def test_exact_contacts_on_a_many_edged_footprint():
