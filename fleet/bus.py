@@ -179,16 +179,18 @@ class FleetBus:
         s = self._session
         fleet = self.config.fleet
         live = s.liveliness()
-        self._declared.append(live.declare_subscriber(
-            keys.alive_uavs(fleet), self._on_liveliness, history=True))
+        # Order matters: our queryable must exist before our token announces us (peers query
+        # a UAV when its token appears), and our subscribers before we look at who is there.
         self._declared.append(s.declare_subscriber(keys.everything(fleet), self._on_sample))
         if isinstance(self.role, UavRole):
-            self._declared.append(live.declare_token(keys.alive_uav(fleet, self.role.uav_id)))
             self._declared.append(s.declare_queryable(
                 keys.uav_space(fleet, self.role.uav_id), self._on_query))
+            self._declared.append(live.declare_token(keys.alive_uav(fleet, self.role.uav_id)))
         elif isinstance(self.role, TargetEmulatorRole):
-            self._declared.append(live.declare_token(keys.alive_targets(fleet)))
             self._declared.append(s.declare_queryable(keys.target_space(fleet), self._on_query))
+            self._declared.append(live.declare_token(keys.alive_targets(fleet)))
+        self._declared.append(live.declare_subscriber(
+            keys.alive_uavs(fleet), self._on_liveliness, history=True))
 
     def _close(self) -> None:
         for entity in reversed([*self._declared, *self._publishers.values()]):
@@ -422,8 +424,28 @@ class FleetBus:
                 return
             changed = (uav_id in self._alive) != alive
             (self._alive.add if alive else self._alive.discard)(uav_id)
+        if changed and alive and self.role != UavRole(uav_id):
+            self._fetch_from(uav_id)
         if changed and self._handlers.on_presence is not None:
             self._call(self._handlers.on_presence, uav_id, alive)
+
+    def _fetch_from(self, uav_id: int) -> None:
+        """Ask a UAV that has just appeared (a late joiner, a restart, a healed partition)
+        for its state, claim and visit record, without blocking this zenoh thread."""
+        session = self._session
+        if session is None:
+            return
+        try:
+            session.get(keys.uav_space(self.config.fleet, uav_id), self._on_reply,
+                        consolidation=zenoh.ConsolidationMode.NONE,
+                        timeout=self.config.sync_timeout_s)
+        except zenoh.ZError as exc:
+            self._counter.add(RejectReason.HANDLER_ERROR, f"query uav {uav_id}: {exc}")
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        sample = reply.ok
+        if sample is not None:
+            self._receive(str(sample.key_expr), sample.payload.to_bytes())
 
     def _call(self, callback: Callable, *args: object) -> None:
         try:

@@ -140,15 +140,14 @@ def test_live_delivery_and_late_joiner_gets_state_claims_and_relayed_visits():
         with FleetBus(config, ObserverRole(), now_s=lambda: time.time() - epoch) as bus:
             wait_for(lambda: 5 in bus.alive_uavs(), 5.0)
             assert bus.alive_uavs() == {5}
-            accepted = bus.sync(timeout_s=2.0)
-            assert accepted >= 4   # state, claim, two visit logs
-            assert bus.uav_states()[5].uav_id == 5
-            assert bus.claims()[5].target_id == 5
+            # Seeing 5's token appear, the bus asks 5 for what it knows: no sync() needed.
+            wait_for(lambda: bus.ledger.visits(2) == (Visit(3.0, 4.0),), 3.0)
             assert bus.ledger.visits(1) == (Visit(2.0, 4.0), Visit(10.0, 12.5))
-            assert bus.ledger.visits(2) == (Visit(3.0, 4.0),)
-            # Syncing again changes nothing: history replies are idempotent.
+            assert bus.claims()[5].target_id == 5
+            # An explicit sync gets the same again and changes nothing: history is idempotent.
             ledger = bus.ledger
-            bus.sync(timeout_s=1.0)
+            assert bus.sync(timeout_s=1.0) >= 4   # state, claim, two visit logs
+            assert bus.uav_states()[5].uav_id == 5
             assert bus.ledger == ledger
             assert sum(bus.rejections().values()) == 0
     finally:
