@@ -20,6 +20,7 @@ SUITES: dict[str, str] = {
     "los": "autonomy.bench.los",
     "mission": "autonomy.bench.mission",
     "planner": "autonomy.bench.planner",
+    "emulator": "sim_bridge.bench",
 }
 
 
