@@ -165,7 +165,13 @@ class FleetBus:
                                "per process: share that one)")
         self._holds_process_lock = True
         try:
-            self._session = zenoh.open(zconfig)
+            try:
+                self._session = zenoh.open(zconfig)
+            except zenoh.ZError as exc:
+                # Typically a listen port already taken or an address this host does not have.
+                text = str(exc).split(" at /")[0]
+                raise BusConfigError(f"{self.config.zenoh_config_file}: cannot open the zenoh "
+                                     f"session: {text}") from None
             self._declare()
         except BaseException:
             self._close()

@@ -4,6 +4,7 @@ joiners, counted rejection of bad payloads, configuration errors."""
 from __future__ import annotations
 
 import json
+import socket
 import time
 from collections import Counter
 from pathlib import Path
@@ -212,6 +213,15 @@ def test_bad_zenoh_config_files_give_a_clear_error(tmp_path):
         BusConfig(garbage).zenoh_config()
     with pytest.raises(ValueError):
         FleetBus(BusConfig(SITL_CONFIG, fleet="a/b"), ObserverRole(), now_s=lambda: 0.0)
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        busy = BusConfig(SITL_CONFIG, listen=(endpoint(taken.getsockname()[1]),), connect=())
+        with pytest.raises(BusConfigError, match="Address already in use"):
+            FleetBus(busy, ObserverRole(), now_s=lambda: 0.0).__enter__()
+    with FleetBus(BusConfig(SITL_CONFIG, listen=(endpoint(free_port()),), connect=()),
+                  ObserverRole(), now_s=lambda: 0.0):
+        pass   # the failed opens above left the one-per-process slot free
 
 
 @pytest.mark.parametrize("name", ["sitl-peer.json5", "multi-host-peer.json5",
