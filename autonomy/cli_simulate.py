@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(config: SimulateConfig) -> int:
-    from autonomy.mission import check_time_step, navigator_pilot, report_dict, simulate
+    from autonomy.mission import NavigatorPilots, check_time_step, report_dict, simulate
     from autonomy.progress import Progress
     from autonomy.rundir import RunWriter
     from autonomy.scenario_load import load_scenario, scenario_to_dict
@@ -74,7 +74,7 @@ def main(config: SimulateConfig) -> int:
     with RunWriter(config.out_dir, scenario_to_dict(scenario), [u.id for u in scenario.uavs],
                    [t.id for t in scenario.targets]) as writer:
         try:
-            result = simulate(scenario, navigator_pilot, seed=seed, dt_s=config.dt_s,
+            result = simulate(scenario, NavigatorPilots(), seed=seed, dt_s=config.dt_s,
                               world=world, recorder=writer,
                               progress=lambda f: progress(f, f"t={f * scenario.duration_s:.0f} s"))
         finally:

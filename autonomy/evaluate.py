@@ -15,7 +15,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from autonomy.mission import DEFAULT_DT_S, MissionResult, navigator_pilot, percentile, simulate
+from autonomy.mission import DEFAULT_DT_S, MissionResult, NavigatorPilots, percentile, simulate
 from autonomy.scenario import Scenario
 
 POLICIES = ("nn_lambda", "nn_distance", "max_gamma", "random")
@@ -84,7 +84,7 @@ def run_job(job: EvalJob) -> EvalRun:
     from autonomy.scenario_load import load_scenario
 
     scenario = with_policy(load_scenario(job.scenario_path), job.policy, job.seed)
-    result = simulate(scenario, navigator_pilot, seed=job.seed, dt_s=job.dt_s)
+    result = simulate(scenario, NavigatorPilots(), seed=job.seed, dt_s=job.dt_s)
     return run_of(result, job.scenario_path)
 
 

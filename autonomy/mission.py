@@ -65,7 +65,8 @@ class PlannerStats:
     failures: int = 0                           # calls that found no intercept
     nodes: int = 0                              # tree vertices over all calls
     plan_times_s: tuple[float, ...] = ()        # per call, wall clock
-    decision_times_s: tuple[float, ...] = ()    # per decision (all candidates' plans)
+    decision_times_s: tuple[float, ...] = ()    # per planner call (a decision: one tree for
+                                                # all candidates; a replan: one target)
     failed_decisions: int = 0                   # decisions where no candidate had a plan
 
 
@@ -407,7 +408,8 @@ def report_dict(result: MissionResult, *, scenario_file: str | None = None) -> d
             "plan_time_p50_s": percentile(p.plan_times_s, 50),
             "plan_time_p95_s": percentile(p.plan_times_s, 95),
             "plan_time_max_s": max(p.plan_times_s) if p.plan_times_s else None,
-            "decisions": len(p.decision_times_s),
+            "planner_calls": len(p.decision_times_s),
+            "planning_time_s": float(sum(p.decision_times_s)),
             "failed_decisions": p.failed_decisions,
             "decision_time_p50_s": percentile(p.decision_times_s, 50),
             "decision_time_p95_s": percentile(p.decision_times_s, 95),
@@ -421,15 +423,14 @@ class NavigatorPilot:
     target's true position now with its known trajectory as the prediction."""
 
     def __init__(self, scenario: Scenario, world: World, trajectories: tuple[Trajectory, ...],
-                 index: int, rng: np.random.Generator):
+                 index: int, rng: np.random.Generator, motion_check=None):
         from autonomy.navigator import Navigator
 
-        spec = scenario.uavs[index]
         self.index = index
         self.uav_ids = tuple(u.id for u in scenario.uavs)
         self.trajectories = trajectories
-        self.navigator = Navigator(spec.id, world, vehicle_model(spec), spec.footprint_radius_m,
-                                   scenario.planner, rng)
+        self.navigator = Navigator.from_scenario(scenario, world, index, rng,
+                                                 motion_check=motion_check)
 
     @property
     def claim(self) -> int | None:
@@ -457,7 +458,20 @@ class NavigatorPilot:
                                               for e in out.events))
 
 
-def navigator_pilot(scenario: Scenario, world: World, trajectories: tuple[Trajectory, ...],
-                    index: int, rng: np.random.Generator) -> Pilot:
-    """Pilot factory for `simulate`: the paper's Alg. 2/3 navigator."""
-    return NavigatorPilot(scenario, world, trajectories, index, rng)
+class NavigatorPilots:
+    """Pilot factory for `simulate`: the paper's Alg. 2/3 navigator for every UAV. The
+    planner's motion check (an occupancy grid of buildings and shadows, the costly part to
+    build) depends on the world only, so the UAVs of one run share one. Use one factory per
+    run."""
+
+    def __init__(self) -> None:
+        self._world: World | None = None
+        self._check = None
+
+    def __call__(self, scenario: Scenario, world: World, trajectories: tuple[Trajectory, ...],
+                 index: int, rng: np.random.Generator) -> Pilot:
+        from autonomy.plan_grid import GridMotionCheck
+
+        if self._world is not world:
+            self._world, self._check = world, GridMotionCheck(world)
+        return NavigatorPilot(scenario, world, trajectories, index, rng, self._check)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 import autonomy
-from autonomy.mission import DEFAULT_DT_S, navigator_pilot, simulate
+from autonomy.mission import DEFAULT_DT_S, NavigatorPilots, simulate
 from autonomy.scenario_load import load_scenario
 from autonomy.world import World
 
@@ -28,16 +28,20 @@ def run(quick: bool) -> list[str]:
         for seed in seeds:
             began = time.perf_counter()
             world = World.from_scenario(scenario)
-            result = simulate(scenario, navigator_pilot, seed=seed, dt_s=DEFAULT_DT_S,
+            result = simulate(scenario, NavigatorPilots(), seed=seed, dt_s=DEFAULT_DT_S,
                               world=world)
             walls.append(time.perf_counter() - began)
-            planning.append(sum(result.planner.plan_times_s))
+            # One planner call grows one tree for all of a decision's targets: its wall time
+            # is the decision time (per-plan times overlap).
+            planning.append(sum(result.planner.decision_times_s))
         verdict = ""
         if len(scenario.uavs) == 2:
             verdict = f" (goal <= {GOAL_S:.0f} s: {'met' if max(walls) <= GOAL_S else 'MISSED'})"
         lines.append(
             f"mission {scenario.name}: {scenario.duration_s:.0f} s, {len(scenario.uavs)} UAV(s), "
             f"dt {DEFAULT_DT_S} s, {len(seeds)} seed(s): wall p50 {np.median(walls):.2f} s, "
-            f"max {max(walls):.2f} s{verdict}; planning {np.median(planning):.2f} s of it "
-            f"(p50), {result.planner.plans} plans in the last run")
+            f"max {max(walls):.2f} s{verdict}; of it planning p50 {np.median(planning):.2f} s, "
+            f"the rest (physics, coverage, navigator bookkeeping) p50 "
+            f"{np.median(np.subtract(walls, planning)):.2f} s; "
+            f"{len(result.planner.decision_times_s)} planner calls in the last run")
     return lines
