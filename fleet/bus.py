@@ -290,9 +290,13 @@ class FleetBus:
             return dict(self._claims)
 
     def claim_resolution(self) -> ClaimResolution:
-        """Who holds which target now, by the fleet's common rule (fleet.claims)."""
+        """Who holds which target now, by the fleet's common rule (fleet.claims). A claim not
+        republished within the freshness limit no longer holds (a live but stuck service
+        must not keep a target for ever)."""
+        oldest_s = self._now_s() - self.config.freshness.max_age_s
         with self._lock:
-            claims, alive = list(self._claims.values()), frozenset(self._alive)
+            claims = [c for c in self._claims.values() if c.t_s >= oldest_s]
+            alive = frozenset(self._alive)
         return resolve_claims(claims, alive)
 
     @property

@@ -235,7 +235,7 @@ def test_shipped_zenoh_configs_load_with_multicast_off_and_a_flight_lease(name):
 
 def test_conflicting_claims_are_counted_and_resolved_among_live_uavs():
     fleet, port, epoch = fleet_name(), free_port(), time.time()
-    now = lambda: time.time() - epoch  # noqa: E731
+    now = lambda: time.time() - epoch  # noqa: E731 - reads `epoch` late: the test moves it
     config = BusConfig(SITL_CONFIG, fleet=fleet, listen=(endpoint(port),), connect=())
     with FleetBus(config, UavRole(1), now_s=now) as bus:
         raw = raw_session(port)
@@ -257,6 +257,9 @@ def test_conflicting_claims_are_counted_and_resolved_among_live_uavs():
             tokens[0].undeclare()
             wait_for(lambda: 3 not in bus.alive_uavs(), 5.0)
             assert bus.claim_resolution().holder(7) == 4
+            # Claims not republished within max_age_s lapse even from live UAVs.
+            epoch -= bus.config.freshness.max_age_s + 1.0
+            assert bus.claim_resolution().winners == {}
         finally:
             raw.close()
 
