@@ -42,7 +42,7 @@ MAX_ALTITUDE_M = 1000.0
 MAX_INTERVAL_US = 60e6              # SET_MESSAGE_INTERVAL: slowest stream accepted
 MIN_INTERVAL_US = 1e3
 MAV_TYPE_GCS = 6
-INFO_MESSAGES = {MsgId.AUTOPILOT_VERSION, MsgId.HOME_POSITION}
+INFO_MESSAGES = {MsgId.AUTOPILOT_VERSION}        # on request only, never streamed
 
 
 @dataclass(frozen=True)

@@ -89,26 +89,63 @@ class Link:
             raise UserError(f"cannot open MAVLink link {url!r}: {exc}") from exc
         self.bytes_in = 0
         self.bytes_out = 0
+        self.dead = False           # a tcp: link whose peer closed (not reconnected)
 
     def fileno(self) -> int:
         return self.conn.fd
 
     def read(self) -> list[bytes]:
+        if not self.datagram:
+            return self._read_stream()
         out = []
         for _ in range(MAX_DATAGRAMS_PER_POLL):
             try:
-                data = self.conn.recv(4096) if not self.datagram else self.conn.recv()
+                data = self.conn.recv()
             except OSError:
                 break
             if not data:
                 break
-            if isinstance(data, str):
-                data = data.encode("latin-1")
             self.bytes_in += len(data)
             out.append(bytes(data))
         return out
 
+    def _read_stream(self) -> list[bytes]:
+        # mavutil's TCP readers neither drop a closed connection (tcpin) nor stay quiet about
+        # it (tcp): read the socket here so EOF frees tcpin for the next client and a closed
+        # tcp link goes quiet, instead of select() waking the loop forever.
+        conn = self.conn
+        out: list[bytes] = []
+        server = self.url.startswith("tcpin:")
+        if conn.port is None:
+            if not server:
+                return out
+            data = conn.recv(4096)          # accepts a waiting client, if any
+            if data:
+                out.append(bytes(data.encode("latin-1") if isinstance(data, str) else data))
+            if conn.port is None:
+                return out
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
+            try:
+                data = conn.port.recv(65536)
+            except BlockingIOError:
+                break
+            except OSError:
+                data = b""
+            if not data:
+                conn.port.close()
+                conn.port = None
+                if server:
+                    conn.fd = conn.listen.fileno()
+                else:
+                    self.dead = True
+                break
+            self.bytes_in += len(data)
+            out.append(data)
+        return out
+
     def write(self, frame: bytes) -> None:
+        if self.dead or (not self.datagram and self.conn.port is None):
+            return
         self.bytes_out += len(frame)
         try:
             self.conn.write(frame)
@@ -314,7 +351,6 @@ class Emulator:
         while clock.now_s() < 0.0 and self.running:
             clock.sleep_until(0.0, max_wall_s=0.2)
         self.boot(max(0.0, clock.now_s()))
-        fds = [link for link in self.links]
         end_s = self.config.duration_s
         while self.running:
             now = clock.now_s()
@@ -334,6 +370,7 @@ class Emulator:
             wait = clock.wall_at(self.state.t_s + dt) - clock.wall_s()
             if wait > 0.0:
                 try:
+                    fds = [link for link in self.links if not link.dead]
                     select.select(fds, [], [], min(wait, MAX_SLEEP_WALL_S))
                 except (OSError, ValueError):
                     clock.sleep_s(min(wait, MAX_SLEEP_WALL_S))
