@@ -54,6 +54,10 @@ _SMALL_MAX_CELLS = 16
 # row) then stay in the CPU caches and the allocator reuses them; measured 1.5-3x faster than
 # one pass over 200,000 segments.
 _CHUNK = 4096
+# Up to this many (segment, piece) pairs, candidates come from one box-test matrix, not the grid.
+_DENSE_PAIRS = 8192
+# Below this many (pair, edge) rows the edge-box cut costs more than it saves.
+_CULL_MIN_ROWS = 2048
 # Above this many candidate pairs per segment, test every segment's first pair before the rest.
 _EARLY_OUT_PAIRS_PER_SEGMENT = 1.5
 
@@ -74,10 +78,9 @@ def polygon_parts(geom) -> list[Polygon]:
 
 def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """CSR expansion: for row counts c, (owner row of each item, item index within its row)."""
-    total = int(counts.sum())
+    ends = np.cumsum(counts)
     owner = np.repeat(np.arange(len(counts)), counts)
-    starts = np.cumsum(counts) - counts
-    local = np.arange(total) - starts[owner]
+    local = np.arange(int(ends[-1]) if len(ends) else 0) - np.repeat(ends - counts, counts)
     return owner, local
 
 
@@ -210,8 +213,26 @@ class PrismSet:
 
     # --- broad phase -----------------------------------------------------------------------
     def _candidates(self, x0, y0, x1, y1) -> tuple[np.ndarray, np.ndarray]:
-        """(segment index, polygon index) pairs whose grid cells the 2D segments pass through.
-        May hold duplicates (a polygon in two traversed cells); they only cost time."""
+        """(segment index, piece index) pairs, grouped by segment, that may touch: those whose
+        grid cells the 2D segments pass through (may hold duplicates, a piece in two traversed
+        cells; they only cost time). For a few segments against a few pieces, every pair's
+        boxes instead: one small matrix costs less than walking the grid."""
+        if len(x0) * len(self.box) <= _DENSE_PAIRS:
+            tol = CONTACT_TOL_M
+            b = self._box_t
+            hit = (np.minimum(x0, x1)[:, None] - tol <= b[2]) \
+                & (np.maximum(x0, x1)[:, None] + tol >= b[0]) \
+                & (np.minimum(y0, y1)[:, None] - tol <= b[3]) \
+                & (np.maximum(y0, y1)[:, None] + tol >= b[1])
+            seg, piece = np.nonzero(hit)
+            return seg, piece
+        return self._grid_candidates(x0, y0, x1, y1)
+
+    @cached_property
+    def _box_t(self) -> np.ndarray:
+        return np.ascontiguousarray(self.box.T)
+
+    def _grid_candidates(self, x0, y0, x1, y1) -> tuple[np.ndarray, np.ndarray]:
         c, tol = self.cell_m, CONTACT_TOL_M
         gy0, gx0 = self.grid_y0_m, self.grid_x0_m
         ylo = np.minimum(y0, y1) - tol
@@ -467,21 +488,10 @@ class PrismSet:
         counts = self.edge_start[piece + 1] - starts
         pe, k = _expand(counts)
         e_idx = starts[pe] + k
-        # Cheap first cut: only edges whose box meets the segment's box can touch it.
-        # (Row-contiguous (fields, rows) arrays and np.take: about twice as fast as
-        # fancy-indexing (rows, fields) arrays here.)
-        sbox = np.take(np.stack([np.minimum(ax, bx) - tol, np.minimum(ay, by) - tol,
-                                 np.maximum(ax, bx) + tol, np.maximum(ay, by) + tol]),
-                       pe, axis=1)
-        eb = np.take(self.edge_box, e_idx, axis=1)
-        hit = eb[0] <= sbox[2]
-        hit &= eb[2] >= sbox[0]
-        hit &= eb[1] <= sbox[3]
-        hit &= eb[3] >= sbox[1]
-        rows = np.nonzero(hit)[0]
-        if len(rows) == 0:
-            return cross_pair, near_pair
-        pe, e_idx = pe[rows], e_idx[rows]
+        if len(e_idx) > _CULL_MIN_ROWS:
+            pe, e_idx = self._cull(pe, e_idx, ax, ay, bx, by)
+            if len(e_idx) == 0:
+                return cross_pair, near_pair
         sdx, sdy = bx - ax, by - ay
         length = np.hypot(sdx, sdy)
         point = length < tol
@@ -504,6 +514,22 @@ class PrismSet:
         cross_pair[pe[cross]] = True
         near_pair[pe[near]] = True
         return cross_pair, near_pair
+
+    def _cull(self, pe, e_idx, ax, ay, bx, by) -> tuple[np.ndarray, np.ndarray]:
+        """Cheap first cut: only edges whose box meets the segment's box can touch it.
+        (Row-contiguous (fields, rows) arrays and np.take: about twice as fast as
+        fancy-indexing (rows, fields) arrays here.)"""
+        tol = CONTACT_TOL_M
+        sbox = np.take(np.stack([np.minimum(ax, bx) - tol, np.minimum(ay, by) - tol,
+                                 np.maximum(ax, bx) + tol, np.maximum(ay, by) + tol]),
+                       pe, axis=1)
+        eb = np.take(self.edge_box, e_idx, axis=1)
+        hit = eb[0] <= sbox[2]
+        hit &= eb[2] >= sbox[0]
+        hit &= eb[1] <= sbox[3]
+        hit &= eb[3] >= sbox[1]
+        rows = np.nonzero(hit)[0]
+        return pe[rows], e_idx[rows]
 
     def _exact(self, parent, ax, ay, bx, by) -> np.ndarray:
         """GEOS decides the near-contact pairs: do the segment's and polygon's interiors meet?"""
