@@ -318,6 +318,9 @@ def admit(fleet: str, key: str, data: bytes, now_s: float,
         raise DecodeError(RejectReason.SPOOFED,
                           f"target {getattr(payload, 'target_id')} on target "
                           f"{parsed.target_id}'s key")
+    if not math.isfinite(now_s):
+        # A broken clock cannot vouch for anything: refuse rather than let all through.
+        raise DecodeError(RejectReason.STALE, f"receiver clock is {now_s}")
     latest_s = payload.end_s if isinstance(payload, VisitEvent) else payload.t_s
     if latest_s > now_s + freshness.max_future_s:
         raise DecodeError(RejectReason.FUTURE, f"t={latest_s:.3f} s, clock {now_s:.3f} s")

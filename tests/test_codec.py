@@ -226,3 +226,24 @@ def test_key_builders_validate_their_inputs():
         keys.visit(FLEET, 1, True)
     assert keys.parse(FLEET, keys.visit(FLEET, 7, 12)) == keys.ParsedKey(keys.Kind.VISIT, 7, 12)
     assert keys.parse_alive_uav(FLEET, keys.alive_uav(FLEET, 9)) == 9
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(st.text(max_size=60), st.lists(st.sampled_from(
+    ["sunpatrol", FLEET, "uav", "target", "state", "claim", "visit", "ledger", "3", "0", "-1",
+     "x", "", "**", "99999999999"]), max_size=6).map("/".join)),
+    st.one_of(st.binary(max_size=50), st.sampled_from([
+        codec.encode(state()), codec.encode(VisitEvent(3, 3, 0.0, 1.0)),
+        codec.encode(VisitLog(3, 3, 1.0, ((0.0, 1.0),))), codec.encode(Claim(3, 9.0, 0, 20.0)),
+        codec.encode(TargetState(3, 9.0, 0, 0, 0, 0, (TrajectoryPoint(9.0, 0, 0),)))])),
+    st.floats(allow_nan=True, allow_infinity=True))
+def test_admit_with_any_key_bytes_and_clock_only_ever_gives_a_payload_or_decode_error(
+        key, data, now_s):
+    try:
+        payload = codec.admit(FLEET, key, data, now_s)
+    except DecodeError as exc:
+        assert isinstance(exc.reason, RejectReason)
+    else:
+        parsed = keys.parse(FLEET, key)
+        assert parsed is not None and codec.decode(codec.encode(payload)) == payload
+        assert math.isfinite(now_s)
