@@ -29,6 +29,7 @@ from autonomy.rrt import arc_coefficients
 
 
 _QUAD_SEGS = 4
+_ARC_CACHE_SIZE = 256
 
 
 @dataclass(frozen=True)
@@ -36,16 +37,15 @@ class _Grid:
     east0_m: float
     north0_m: float
     cell_m: float
-    free: np.ndarray         # (nx, ny) bool; cell (i, j) spans east0 + i*cell ...
+    free: np.ndarray         # (nx + 2, ny + 2) bool with a False border; cell (i, j) of D
+                             # spans east0 + i*cell ... and is stored at [i + 1, j + 1]
 
     def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        i = np.floor((x - self.east0_m) / self.cell_m)
-        j = np.floor((y - self.north0_m) / self.cell_m)
         nx, ny = self.free.shape
-        inside = (i >= 0) & (i < nx) & (j >= 0) & (j < ny)
-        out = np.zeros(x.shape, dtype=bool)
-        out[inside] = self.free[i[inside].astype(np.intp), j[inside].astype(np.intp)]
-        return out
+        # Anything outside D (or NaN) lands on the False border.
+        i = np.clip((x - self.east0_m) / self.cell_m + 1.0, 0.0, nx - 1).astype(np.intp)
+        j = np.clip((y - self.north0_m) / self.cell_m + 1.0, 0.0, ny - 1).astype(np.intp)
+        return self.free[i, j]
 
 
 class GridMotionCheck:
@@ -61,6 +61,7 @@ class GridMotionCheck:
         self._grids: dict[object, _Grid] = {}
         self._sun_by_t: dict[float, object] = {}
         self._obstacles_grown = None
+        self._arc_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
     def _sun(self, t_s: float):
         sun = self._sun_by_t.get(t_s)
@@ -83,7 +84,7 @@ class GridMotionCheck:
         nx = max(1, int(math.ceil((a.east_max_m - a.east_min_m) / c)))
         ny = max(1, int(math.ceil((a.north_max_m - a.north_min_m) / c)))
         if sun.elevation_rad <= 0.0:
-            return _Grid(a.east_min_m, a.north_min_m, c, np.zeros((nx, ny), dtype=bool))
+            return _Grid(a.east_min_m, a.north_min_m, c, np.zeros((nx + 2, ny + 2), dtype=bool))
         cx = a.east_min_m + c * (np.arange(nx) + 0.5)
         cy = a.north_min_m + c * (np.arange(ny) + 0.5)
         gx, gy = np.meshgrid(cx, cy, indexing="ij")
@@ -95,10 +96,26 @@ class GridMotionCheck:
         for geom in (self._obstacles_grown, _grown(self.world.shadows(t_s), self.margin_m)):
             if geom is not None:
                 free &= ~shapely.intersects_xy(geom, gx, gy)
-        return _Grid(a.east_min_m, a.north_min_m, c, free)
+        padded = np.zeros((nx + 2, ny + 2), dtype=bool)
+        padded[1:-1, 1:-1] = free
+        return _Grid(a.east_min_m, a.north_min_m, c, padded)
 
     def in_area(self, xy: np.ndarray) -> np.ndarray:
         return self.world.in_area(xy)
+
+    def _arcs(self, pairs: tuple[complex, ...], dt_s: float, n: int
+              ) -> tuple[np.ndarray, np.ndarray]:
+        key = (pairs, dt_s, n)
+        hit = self._arc_cache.get(key)
+        if hit is None:
+            u = np.linspace(0.0, dt_s, n)[None, :]
+            v = np.array([p.real for p in pairs])[:, None]
+            w = np.array([p.imag for p in pairs])[:, None]
+            hit = arc_coefficients(v, w, u)
+            if len(self._arc_cache) > _ARC_CACHE_SIZE:
+                self._arc_cache.clear()
+            self._arc_cache[key] = hit
+        return hit
 
     def motions_valid(self, x: np.ndarray, y: np.ndarray, th: np.ndarray, v: np.ndarray,
                       w: np.ndarray, t_s: np.ndarray, dt_s: float) -> np.ndarray:
@@ -108,9 +125,12 @@ class GridMotionCheck:
         if x.size == 0:
             return np.zeros(0, dtype=bool)
         v = np.asarray(v, dtype=float)
-        n = int(np.ceil(float(np.abs(v).max()) * dt_s / self.spacing_m)) + 1
-        u = np.linspace(0.0, dt_s, max(2, n))[None, :]
-        a, b = arc_coefficients(v[:, None], np.asarray(w, float)[:, None], u)
+        w = np.asarray(w, dtype=float)
+        # Few distinct controls: their sampled arcs come from a small table.
+        pairs, inverse = np.unique(v + 1j * w, return_inverse=True)
+        n = int(np.ceil(float(np.abs(pairs.real).max()) * dt_s / self.spacing_m)) + 1
+        a_tab, b_tab = self._arcs(tuple(pairs.tolist()), float(dt_s), max(2, n))
+        a, b = a_tab[inverse.reshape(-1)], b_tab[inverse.reshape(-1)]
         th = np.asarray(th, dtype=float)
         c, s_ = np.cos(th)[:, None], np.sin(th)[:, None]
         px = x[:, None] + a * c + b * s_

@@ -242,7 +242,13 @@ class _Tree:
     """Vertices as flat arrays: state (x, y, theta), control (v, omega) from the parent,
     parent index, timestamp k; and per target, whether a pursuit already started here."""
 
-    def __init__(self, capacity: int, n_targets: int, x0: float, y0: float, th0: float) -> None:
+    def __init__(self, capacity: int, n_targets: int, max_k: int, x0: float, y0: float,
+                 th0: float) -> None:
+        self.max_k = max_k
+        # For `nearest`: positions as rows, and |p|^2 (infinite once k reaches the horizon,
+        # so such a vertex is never the nearest).
+        self.xy = np.empty((capacity, 2))
+        self.sq = np.full(capacity, np.inf)
         self.x = np.empty(capacity)
         self.y = np.empty(capacity)
         self.th = np.empty(capacity)
@@ -252,6 +258,8 @@ class _Tree:
         self.k = np.zeros(capacity, dtype=np.int64)
         self.connected = np.zeros((capacity, n_targets), dtype=bool)
         self.x[0], self.y[0], self.th[0] = x0, y0, th0
+        self.xy[0] = x0, y0
+        self.sq[0] = x0 * x0 + y0 * y0
         self.n = 1
 
     @property
@@ -263,7 +271,10 @@ class _Tree:
         self.x[i], self.y[i], self.th[i] = x, y, th
         self.v[i], self.w[i] = v, w
         self.parent[i] = parent
-        self.k[i] = self.k[parent] + 1
+        k = self.k[parent] + 1
+        self.k[i] = k
+        self.xy[i] = x, y
+        self.sq[i] = x * x + y * y if k < self.max_k else math.inf
         self.n += 1
         return i
 
@@ -327,12 +338,8 @@ def nearest(tree: _Tree, points: np.ndarray, max_k: int) -> np.ndarray:
     """Index of the vertex nearest (horizontally) to each point, among vertices that can still
     grow (timestamp below the horizon)."""
     n = tree.n
-    dx = points[:, 0:1] - tree.x[None, :n]
-    dy = points[:, 1:2] - tree.y[None, :n]
-    d2 = dx * dx + dy * dy
-    if tree.k[n - 1] >= max_k or tree.k[:n].max() >= max_k:
-        d2[:, tree.k[:n] >= max_k] = np.inf
-    return np.argmin(d2, axis=1)
+    # |p - x|^2 = |x|^2 - 2 p.x + |p|^2; the last term does not change the argmin.
+    return np.argmin(tree.sq[None, :n] - 2.0 * (points @ tree.xy[:n].T), axis=1)
 
 
 @dataclass(frozen=True)
@@ -447,7 +454,7 @@ def plan_intercepts(start: VehicleState, targets: Sequence[Trajectory], world,
             fail(j, PlanStatus.START_INVALID,
                  "start is outside D, inside a building's safety zone or in shadow", 1)
         return tuple(results)
-    tree = _Tree(node_budget, n_t, x0, y0, th0)
+    tree = _Tree(node_budget, n_t, max_k, x0, y0, th0)
     ks = np.arange(max_k + 1)
     goals: list[_Goal] = []
     for j, tr in enumerate(targets):
