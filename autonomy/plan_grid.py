@@ -30,6 +30,8 @@ from autonomy.rrt import arc_coefficients
 
 _QUAD_SEGS = 4
 _ARC_CACHE_SIZE = 256
+# Extra growth so a cell centre within float rounding of the grown boundary is never free.
+_HAIR_M = 1e-6
 
 
 @dataclass(frozen=True)
@@ -95,7 +97,7 @@ class GridMotionCheck:
                 & (gy - r >= a.north_min_m) & (gy + r <= a.north_max_m))
         for geom in (self._obstacles_grown, _grown(self.world.shadows(t_s), self.margin_m)):
             if geom is not None:
-                free &= ~shapely.intersects_xy(geom, gx, gy)
+                free &= ~rasterize(geom, a.east_min_m, a.north_min_m, c, nx, ny)
         padded = np.zeros((nx + 2, ny + 2), dtype=bool)
         padded[1:-1, 1:-1] = free
         return _Grid(a.east_min_m, a.north_min_m, c, padded)
@@ -170,11 +172,55 @@ class GridMotionCheck:
         return ok
 
 
+def rasterize(geom, east0_m: float, north0_m: float, cell_m: float, nx: int, ny: int
+              ) -> np.ndarray:
+    """(nx, ny) bool: cell centres inside the (Multi)Polygon `geom`, by an even-odd scanline
+    fill over all its rings (the parts of a union do not overlap). A centre within float
+    rounding of the boundary may fall either way: callers grow `geom` by a hair for that."""
+    out = np.zeros((ny, nx + 1), dtype=np.int32)
+    rings = shapely.get_rings(shapely.get_parts(geom))
+    if len(rings) == 0:
+        return np.zeros((nx, ny), dtype=bool)
+    coords, ring = shapely.get_coordinates(rings, return_index=True)
+    same = ring[:-1] == ring[1:]
+    a, b = coords[:-1][same], coords[1:][same]
+    ya, yb = a[:, 1], b[:, 1]
+    sloped = ya != yb
+    a, b, ya, yb = a[sloped], b[sloped], ya[sloped], yb[sloped]
+    lo, hi = np.minimum(ya, yb), np.maximum(ya, yb)
+    # Rows whose centre y_j = north0 + cell (j + 1/2) lies in [lo, hi): half-open, so a vertex
+    # shared by two edges is counted once and every row crosses a closed ring an even number
+    # of times.
+    j0 = np.clip(np.ceil((lo - north0_m) / cell_m - 0.5), 0, ny).astype(np.int64)
+    j1 = np.clip(np.ceil((hi - north0_m) / cell_m - 0.5), 0, ny).astype(np.int64)
+    counts = np.maximum(j1 - j0, 0)
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros((nx, ny), dtype=bool)
+    edge = np.repeat(np.arange(len(counts)), counts)
+    starts = np.cumsum(counts) - counts
+    row = j0[edge] + (np.arange(total) - starts[edge])
+    y = north0_m + cell_m * (row + 0.5)
+    ea, eb = a[edge], b[edge]
+    x = ea[:, 0] + (y - ea[:, 1]) * (eb[:, 0] - ea[:, 0]) / (eb[:, 1] - ea[:, 1])
+    order = np.lexsort((x, row))
+    x, row = x[order], row[order]
+    x_in, x_out, r = x[0::2], x[1::2], row[0::2]
+    # Cells whose centre x_i = east0 + cell (i + 1/2) lies in [x_in, x_out].
+    i0 = np.clip(np.ceil((x_in - east0_m) / cell_m - 0.5), 0, nx).astype(np.int64)
+    i1 = np.clip(np.floor((x_out - east0_m) / cell_m - 0.5) + 1, 0, nx).astype(np.int64)
+    span = i1 > i0
+    np.add.at(out, (r[span], i0[span]), 1)
+    np.add.at(out, (r[span], i1[span]), -1)
+    return (np.cumsum(out[:, :nx], axis=1) > 0).T
+
+
 def _grown(geom, margin_m: float):
     if geom is None or geom.is_empty:
         return None
     # Round joins are drawn with chords inside the true circle: grow by the chord's sagitta
     # more so the grown set still contains every point within margin_m.
-    grown = geom.buffer(margin_m / math.cos(math.pi / (4 * _QUAD_SEGS)), quad_segs=_QUAD_SEGS)
+    grown = geom.buffer(margin_m / math.cos(math.pi / (4 * _QUAD_SEGS)) + _HAIR_M,
+                        quad_segs=_QUAD_SEGS)
     shapely.prepare(grown)
     return grown

@@ -311,3 +311,28 @@ def test_one_shared_tree_plans_every_target_legally():
     shaded = plan_intercepts(VehicleState(0.0, -10.0, 0.0, Z, 0.0), trajs, world, model_for(),
                              R, SETTINGS, np.random.default_rng(2))
     assert all(p.status is PlanStatus.START_INVALID for p in shaded)
+
+
+def test_scanline_raster_equals_point_in_polygon():
+    import shapely
+    from shapely.geometry import Polygon
+    from autonomy.plan_grid import rasterize
+
+    rng = np.random.default_rng(5)
+    parts = []
+    for _ in range(12):
+        cx, cy = rng.uniform(20, 180, 2)
+        n = int(rng.integers(3, 9))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+        rad = rng.uniform(5, 30, n)
+        parts.append(Polygon(np.column_stack([cx + rad * np.cos(ang), cy + rad * np.sin(ang)])))
+    ring = Polygon([(60, 60), (140, 60), (140, 140), (60, 140)],
+                   holes=[[(80, 80), (120, 80), (120, 120), (80, 120)]])
+    geom = shapely.unary_union(parts + [ring]).buffer(0.7)
+    for cell in (1.0, 0.7, 2.5):
+        nx, ny = int(210 / cell), int(190 / cell)
+        gx, gy = np.meshgrid(-5 + cell * (np.arange(nx) + 0.5), 3 + cell * (np.arange(ny) + 0.5),
+                             indexing="ij")
+        ref = shapely.intersects_xy(geom, gx, gy)
+        got = rasterize(geom, -5.0, 3.0, cell, nx, ny)
+        assert got.shape == ref.shape and (got == ref).all()
