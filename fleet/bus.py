@@ -102,6 +102,9 @@ class Handlers:
     on_visit: Callable[[VisitEvent], None] | None = None
     on_target_state: Callable[[TargetState], None] | None = None
     on_presence: Callable[[int, bool], None] | None = None
+    # Called with the new ledger whenever the visit record grew, by a live report or by a
+    # peer's history (late join, healed partition).
+    on_ledger: Callable[[VisitLedger], None] | None = None
 
 
 class RejectionCounter:
@@ -387,6 +390,7 @@ class FleetBus:
         callback: Callable | None = None
         arg: object = payload
         with self._lock:
+            ledger_before = self._ledger
             if self._over_capacity(payload):
                 self._counter.add(RejectReason.OVER_CAPACITY, f"{type(payload).__name__}")
                 return
@@ -418,8 +422,11 @@ class FleetBus:
                     callback = self._handlers.on_visit
             elif isinstance(payload, VisitLog):
                 self._ledger = self._ledger.with_log(payload)
+            ledger = self._ledger
         if callback is not None:
             self._call(callback, arg)
+        if ledger is not ledger_before and self._handlers.on_ledger is not None:
+            self._call(self._handlers.on_ledger, ledger)
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)

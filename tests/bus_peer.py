@@ -4,7 +4,7 @@ Run as a separate process (so presence can be tested with kill -9 / SIGSTOP):
     python tests/bus_peer.py --config F --fleet NAME --uav-id N --epoch T [--listen EP]
         [--connect EP] [--visit TARGET:START:END ...] [--exit-after S]
 Prints `READY` once its session and token are up, then one `LEDGER <targets> <intervals>`
-line whenever its visit record changes. Exits 0 on SIGTERM.
+line whenever its visit record grows. Exits 0 on SIGTERM.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from pathlib import Path
 
 from fleet.bus import BusConfig, FleetBus, Handlers, UavRole
 from fleet.schema import Claim, UavMode, UavState, VisitEvent
+from fleet.visits import VisitLedger
 
 
 def main() -> int:
@@ -49,17 +50,12 @@ def main() -> int:
                        connect=tuple(args.connect or ()))
     visits = [VisitEvent(args.uav_id, int(t), float(a), float(b))
               for t, a, b in (v.split(":") for v in args.visit)]
-    holder: list[FleetBus] = []
-
-    def on_visit(_event: VisitEvent) -> None:
-        if holder:
-            ledger = holder[0].ledger
-            say(f"LEDGER {len(ledger.target_ids)} "
-                f"{sum(len(ledger.visits(t)) for t in ledger.target_ids)}")
+    def on_ledger(ledger: VisitLedger) -> None:
+        say(f"LEDGER {len(ledger.target_ids)} "
+            f"{sum(len(ledger.visits(t)) for t in ledger.target_ids)}")
 
     with FleetBus(config, UavRole(args.uav_id), now_s=now_s,
-                  handlers=Handlers(on_visit=on_visit)) as bus:
-        holder.append(bus)
+                  handlers=Handlers(on_ledger=on_ledger)) as bus:
         say("READY")
         started = time.monotonic()
         k = 0
