@@ -1,0 +1,94 @@
+"""Path tracking: the velocity setpoint that follows the navigator's Alg. 1 path, closing the
+loop on the vehicle's REPORTED position and heading (never on where the plan says it is).
+
+The reference at time t is the plan's own motion: the path point whose step contains t,
+moved along its control (v_r, omega_r) to t. With the tracking errors in the vehicle's frame
+(e_x along the heading, e_y to the left, e_theta heading error), Kanayama's law
+(Kanayama et al. 1990, stable for v_r > 0):
+
+    v     = v_r cos(e_theta) + K_along e_x
+    omega = omega_r + v_r K_cross e_y + K_heading sin(e_theta)
+
+clamped to the unicycle limits of eq. 2 (|v| <= V_max, |omega| <= Omega_max). Without a plan
+(choosing, giving way, fallback flight) the navigator's command is flown as it is. The climb
+rate holds the mission altitude. Pure: no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from autonomy.onboard.config import ControlSettings
+from autonomy.rrt import InterceptPlan
+from autonomy.vehicle import UnicycleCommand, VehicleModel, move, wrap_angle
+
+
+@dataclass(frozen=True)
+class Reference:
+    east_m: float
+    north_m: float
+    heading_rad: float
+    speed_m_s: float
+    yaw_rate_rad_s: float
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """What goes to the autopilot: a world-frame velocity and a yaw rate."""
+
+    vel_east_m_s: float
+    vel_north_m_s: float
+    climb_m_s: float
+    yaw_rate_rad_s: float
+    command: UnicycleCommand            # the unicycle controls it stands for
+    tracking_error_m: float | None      # distance to the reference (None: no plan)
+
+
+def reference_at(plan: InterceptPlan, t_s: float) -> Reference | None:
+    """The plan's pose and controls at t (None outside [start, intercept))."""
+    point = plan.point_at(t_s)
+    if point is None:
+        return None
+    dt = max(0.0, t_s - point.t_s)
+    x, y, h = move(point.east_m, point.north_m, point.heading_rad, point.speed_m_s,
+                   point.yaw_rate_rad_s, dt)
+    return Reference(x, y, h, point.speed_m_s, point.yaw_rate_rad_s)
+
+
+def track(ref: Reference, east_m: float, north_m: float, heading_rad: float,
+          settings: ControlSettings) -> UnicycleCommand:
+    dx, dy = ref.east_m - east_m, ref.north_m - north_m
+    c, s = math.cos(heading_rad), math.sin(heading_rad)
+    e_x = c * dx + s * dy
+    e_y = -s * dx + c * dy
+    e_h = wrap_angle(ref.heading_rad - heading_rad)
+    v = ref.speed_m_s * math.cos(e_h) + settings.along_gain_1_s * e_x
+    omega = (ref.yaw_rate_rad_s + ref.speed_m_s * settings.cross_gain_1_m2 * e_y
+             + settings.heading_gain_1_s * math.sin(e_h))
+    return UnicycleCommand(v, omega)
+
+
+def _clamp(value: float, limit: float) -> float:
+    return max(-limit, min(limit, value))
+
+
+def setpoint(t_s: float, east_m: float, north_m: float, up_m: float, heading_rad: float,
+             plan: InterceptPlan | None, fallback: UnicycleCommand, altitude_m: float,
+             model: VehicleModel, settings: ControlSettings) -> Setpoint:
+    """The setpoint for the vehicle as reported at t."""
+    ref = reference_at(plan, t_s) if plan is not None else None
+    if ref is not None:
+        cmd = track(ref, east_m, north_m, heading_rad, settings)
+        error = math.hypot(ref.east_m - east_m, ref.north_m - north_m)
+    elif plan is not None and plan.path and t_s < plan.path[0].t_s:
+        cmd = UnicycleCommand(0.0, 0.0)     # planned ahead of time: wait at the start
+        error = math.hypot(plan.path[0].east_m - east_m, plan.path[0].north_m - north_m)
+    else:
+        cmd = fallback
+        error = None
+    v = _clamp(cmd.speed_m_s, model.max_speed_m_s)
+    omega = _clamp(cmd.yaw_rate_rad_s, model.max_yaw_rate_rad_s)
+    climb = _clamp(settings.altitude_gain_1_s * (altitude_m - up_m), model.max_climb_rate_m_s)
+    return Setpoint(v * math.cos(heading_rad), v * math.sin(heading_rad), climb, omega,
+                    UnicycleCommand(v, omega, climb), error)

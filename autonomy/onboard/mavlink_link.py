@@ -1,0 +1,392 @@
+"""THE one module on the companion side that encodes and decodes MAVLink (MAVLink 2, the
+ardupilotmega dialect). Everything else sees the typed objects below, in the local
+east/north/up frame of the scenario with headings counter-clockwise from east; the NED / yaw /
+lat-lon conversions happen only here.
+
+Position comes from GLOBAL_POSITION_INT (lat/lon converted around the scenario's geographic
+origin; relative_alt is height above home = ground), heading from ATTITUDE.yaw. Using the
+global position, not LOCAL_POSITION_NED, keeps the frame right on a real ArduCopter, whose
+local origin is wherever its EKF started.
+
+Commands follow MAVSDK's rules: COMMAND_LONG, wait `timeout` for the matching COMMAND_ACK,
+resend up to `retries` times with the `confirmation` field counting up; IN_PROGRESS restarts
+the wait; any other result is final.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import time
+from dataclasses import dataclass
+from enum import IntEnum
+from typing import Callable
+
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from autonomy.errors import UserError
+from autonomy.scenario import GeoOrigin
+
+WGS84_A_M = 6378137.0
+WGS84_E2 = 6.69437999014e-3
+HALF_PI = 0.5 * math.pi
+URL_SCHEMES = ("udpin", "udpout", "udp", "tcp", "tcpin")
+MAX_MESSAGES_PER_POLL = 512   # a flood of input cannot starve the control loop
+# Autopilot heartbeats are told apart from GCS / companion / gimbal ones by type.
+_NOT_AUTOPILOT_TYPES = {mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                        mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_TYPE_ADSB,
+                        mavlink.MAV_TYPE_CAMERA}
+
+
+class FlightMode(IntEnum):
+    """ArduCopter custom_mode numbers used by the service."""
+
+    STABILIZE = 0
+    GUIDED = 4
+    LOITER = 5
+    RTL = 6
+    LAND = 9
+
+
+class Result(IntEnum):
+    """MAV_RESULT, plus TIMEOUT for no ACK after every retry."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+    IN_PROGRESS = 5
+    CANCELLED = 6
+    TIMEOUT = -1
+
+
+class Command(IntEnum):
+    NAV_RETURN_TO_LAUNCH = mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH
+    NAV_LAND = mavlink.MAV_CMD_NAV_LAND
+    NAV_TAKEOFF = mavlink.MAV_CMD_NAV_TAKEOFF
+    DO_SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
+    COMPONENT_ARM_DISARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+    SET_MESSAGE_INTERVAL = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+
+
+class Stream(IntEnum):
+    """Message ids the service asks for with SET_MESSAGE_INTERVAL."""
+
+    SYS_STATUS = mavlink.MAVLINK_MSG_ID_SYS_STATUS
+    ATTITUDE = mavlink.MAVLINK_MSG_ID_ATTITUDE
+    GLOBAL_POSITION_INT = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+    BATTERY_STATUS = mavlink.MAVLINK_MSG_ID_BATTERY_STATUS
+    EXTENDED_SYS_STATE = mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
+
+
+@dataclass(frozen=True)
+class AutopilotHeartbeat:
+    sysid: int
+    compid: int
+    mode: int               # custom_mode (FlightMode value on ArduCopter)
+    armed: bool
+    system_status: int
+
+
+@dataclass(frozen=True)
+class PositionReport:
+    east_m: float
+    north_m: float
+    up_m: float             # above home (ground)
+    vel_east_m_s: float
+    vel_north_m_s: float
+    climb_m_s: float
+
+
+@dataclass(frozen=True)
+class AttitudeReport:
+    heading_rad: float      # counter-clockwise from east
+    yaw_rate_rad_s: float   # counter-clockwise positive
+
+
+@dataclass(frozen=True)
+class BatteryReport:
+    remaining_pct: float | None
+
+
+@dataclass(frozen=True)
+class LandedReport:
+    on_ground: bool
+
+
+@dataclass(frozen=True)
+class SunlitReport:
+    """The emulator's NAMED_VALUE_FLOAT "SUNLIT" (a real vehicle does not send it)."""
+
+    sunlit: bool
+
+
+@dataclass(frozen=True)
+class CommandAck:
+    command: int
+    result: int
+
+
+@dataclass(frozen=True)
+class StatusText:
+    severity: int
+    text: str
+
+
+Inbound = (AutopilotHeartbeat | PositionReport | AttitudeReport | BatteryReport | LandedReport
+           | SunlitReport | CommandAck | StatusText)
+
+
+def check_url(url: str) -> None:
+    scheme, sep, rest = url.partition(":")
+    host, sep2, port = rest.rpartition(":")
+    if not sep or scheme not in URL_SCHEMES or not sep2 or not host or not port.isdigit() \
+            or not 0 <= int(port) <= 65535:
+        raise UserError(f"bad MAVLink URL {url!r}: expected one of "
+                        f"{', '.join(s + ':HOST:PORT' for s in URL_SCHEMES)}")
+
+
+class LocalFrame:
+    """WGS-84 lat/lon <-> local east/north metres around the scenario origin (a tangent-plane
+    approximation, centimetre-true over a few km)."""
+
+    def __init__(self, origin: GeoOrigin) -> None:
+        self.origin = origin
+        lat = math.radians(origin.lat_deg)
+        w = 1.0 - WGS84_E2 * math.sin(lat) ** 2
+        self.m_per_deg_lat = math.radians(1.0) * WGS84_A_M * (1.0 - WGS84_E2) / w ** 1.5
+        self.m_per_deg_lon = math.radians(1.0) * WGS84_A_M / math.sqrt(w) * math.cos(lat)
+
+    def to_local(self, lat_deg: float, lon_deg: float) -> tuple[float, float]:
+        return ((lon_deg - self.origin.lon_deg) * self.m_per_deg_lon,
+                (lat_deg - self.origin.lat_deg) * self.m_per_deg_lat)
+
+
+def yaw_to_heading(yaw_rad: float) -> float:
+    return (HALF_PI - yaw_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class MavlinkLink:
+    """One MAVLink connection to the autopilot (sockets by pymavlink's mavutil, so URLs mean
+    what they mean to MAVProxy). Not thread-safe: the service's control loop owns it."""
+
+    def __init__(self, url: str, origin: GeoOrigin, *, companion_compid: int,
+                 companion_sysid: int | None = None, autopilot_sysid: int | None = None,
+                 wall_s: Callable[[], float] = time.monotonic,
+                 sleep_s: Callable[[float], None] = time.sleep) -> None:
+        check_url(url)
+        self.url = url
+        self.frame = LocalFrame(origin)
+        self.companion_compid = companion_compid
+        self.companion_sysid = companion_sysid
+        self.autopilot_sysid = autopilot_sysid
+        self.autopilot_compid = 1
+        self.wall_s = wall_s
+        self.sleep_s = sleep_s
+        self._pending: list[Inbound] = []
+        self.bad_frames = 0
+        self.received = 0
+        self.sent = 0
+        self._boot_wall_s = wall_s()
+        self.conn = None
+        self.open()
+
+    # --- connection -------------------------------------------------------------------------
+    def open(self) -> None:
+        sysid = self.companion_sysid or self.autopilot_sysid or 1
+        try:
+            self.conn = mavutil.mavlink_connection(
+                self.url, source_system=sysid, source_component=self.companion_compid,
+                dialect="ardupilotmega", autoreconnect=True)
+        except (OSError, ValueError) as exc:
+            raise UserError(f"cannot open MAVLink link {self.url!r}: {exc}") from None
+        self.conn.mav.robust_parsing = True
+
+    def reopen(self) -> bool:
+        """Close and open the socket again (a TCP peer that went away, a udpout whose route
+        changed). False if it cannot be opened now; try again later."""
+        self.close()
+        try:
+            self.open()
+        except UserError:
+            return False
+        return True
+
+    def close(self) -> None:
+        if self.conn is not None:
+            try:
+                self.conn.close()
+            except OSError:
+                pass
+            self.conn = None
+
+    def _adopt(self, hb: AutopilotHeartbeat) -> None:
+        """Talk to this autopilot from now on (its sysid is ours too unless configured)."""
+        self.autopilot_sysid = hb.sysid
+        self.autopilot_compid = hb.compid
+        if self.companion_sysid is None and self.conn is not None:
+            self.conn.mav.srcSystem = hb.sysid
+
+    # --- inbound ----------------------------------------------------------------------------
+    def poll(self) -> list[Inbound]:
+        out, self._pending = self._pending, []
+        if self.conn is None:
+            return out
+        for _ in range(MAX_MESSAGES_PER_POLL):
+            try:
+                m = self.conn.recv_match(blocking=False)
+            except (OSError, ValueError, TypeError, IndexError, struct.error):
+                self.bad_frames += 1
+                break
+            if m is None:
+                break
+            typed = self._convert(m)
+            if typed is not None:
+                out.append(typed)
+        return out
+
+    def _convert(self, m) -> Inbound | None:
+        kind = m.get_type()
+        if kind == "BAD_DATA" or kind.startswith("UNKNOWN"):
+            self.bad_frames += 1
+            return None
+        src, comp = m.get_srcSystem(), m.get_srcComponent()
+        if kind == "HEARTBEAT":
+            if m.type in _NOT_AUTOPILOT_TYPES or m.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+                return None
+            if self.autopilot_sysid is not None and src != self.autopilot_sysid:
+                return None
+            hb = AutopilotHeartbeat(src, comp, int(m.custom_mode),
+                                    bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+                                    int(m.system_status))
+            if self.autopilot_sysid is None or comp != self.autopilot_compid:
+                self._adopt(hb)
+            self.received += 1
+            return hb
+        if self.autopilot_sysid is None or src != self.autopilot_sysid:
+            return None
+        self.received += 1
+        try:
+            return self._typed(kind, m)
+        except (ValueError, TypeError, OverflowError):
+            self.bad_frames += 1
+            return None
+
+    def _typed(self, kind: str, m) -> Inbound | None:
+        if kind == "GLOBAL_POSITION_INT":
+            east, north = self.frame.to_local(m.lat * 1e-7, m.lon * 1e-7)
+            values = (east, north, m.relative_alt * 1e-3)
+            if not all(map(math.isfinite, values)):
+                return None
+            return PositionReport(east, north, m.relative_alt * 1e-3, m.vy * 1e-2,
+                                  m.vx * 1e-2, -m.vz * 1e-2)
+        if kind == "ATTITUDE":
+            if not (math.isfinite(m.yaw) and math.isfinite(m.yawspeed)):
+                return None
+            return AttitudeReport(yaw_to_heading(m.yaw), -m.yawspeed)
+        if kind == "SYS_STATUS":
+            pct = m.battery_remaining
+            return BatteryReport(None if pct < 0 else float(pct))
+        if kind == "BATTERY_STATUS":
+            pct = m.battery_remaining
+            return BatteryReport(None if pct < 0 else float(pct))
+        if kind == "EXTENDED_SYS_STATE":
+            return LandedReport(m.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND)
+        if kind == "NAMED_VALUE_FLOAT":
+            name = m.name if isinstance(m.name, str) else m.name.decode("ascii", "replace")
+            if name.rstrip("\x00") == "SUNLIT" and math.isfinite(m.value):
+                return SunlitReport(m.value > 0.5)
+            return None
+        if kind == "COMMAND_ACK":
+            return CommandAck(int(m.command), int(m.result))
+        if kind == "STATUSTEXT":
+            text = m.text if isinstance(m.text, str) else m.text.decode("ascii", "replace")
+            return StatusText(int(m.severity), text.rstrip("\x00"))
+        return None
+
+    # --- outbound ---------------------------------------------------------------------------
+    def _target(self) -> tuple[int, int]:
+        return (self.autopilot_sysid or 0, self.autopilot_compid)
+
+    def _send(self, send: Callable, *args) -> None:
+        if self.conn is None:
+            return
+        try:
+            send(*args)
+            self.sent += 1
+        except OSError:
+            pass    # no route now: link-loss handling notices the silence, not this
+
+    def send_heartbeat(self, active: bool) -> None:
+        state = mavlink.MAV_STATE_ACTIVE if active else mavlink.MAV_STATE_STANDBY
+        self._send(self.conn.mav.heartbeat_send if self.conn else None,
+                   mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                   state)
+
+    def send_velocity(self, vel_east_m_s: float, vel_north_m_s: float, climb_m_s: float,
+                      yaw_rate_rad_s: float) -> None:
+        """SET_POSITION_TARGET_LOCAL_NED, velocity + yaw rate (position, acceleration and yaw
+        ignored), in LOCAL_NED: world-frame velocity, the same on ArduCopter and the
+        emulator."""
+        if self.conn is None:
+            return
+        mask = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
+                | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+                | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
+                | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+                | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+                | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+                | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE)
+        sysid, compid = self._target()
+        boot_ms = int((self.wall_s() - self._boot_wall_s) * 1000.0) & 0xFFFFFFFF
+        self._send(self.conn.mav.set_position_target_local_ned_send, boot_ms, sysid, compid,
+                   mavlink.MAV_FRAME_LOCAL_NED, mask, 0.0, 0.0, 0.0,
+                   float(vel_north_m_s), float(vel_east_m_s), float(-climb_m_s),
+                   0.0, 0.0, 0.0, 0.0, float(-yaw_rate_rad_s))
+
+    def command(self, command: Command, params: tuple[float, ...] = (), *, timeout_s: float,
+                retries: int, on_message: Callable[[Inbound], None] | None = None) -> Result:
+        """COMMAND_LONG until its COMMAND_ACK (MAVSDK's retry rules). Messages that arrive
+        meanwhile go to `on_message` (or stay queued for the next poll)."""
+        p = (tuple(float(x) for x in params) + (0.0,) * 7)[:7]
+        sysid, compid = self._target()
+        for attempt in range(retries + 1):
+            if self.conn is None:
+                return Result.TIMEOUT
+            self._send(self.conn.mav.command_long_send, sysid, compid, int(command),
+                       min(attempt, 255), *p)
+            deadline = self.wall_s() + timeout_s
+            while self.wall_s() < deadline:
+                for msg in self.poll():
+                    if isinstance(msg, CommandAck) and msg.command == int(command):
+                        if msg.result == Result.IN_PROGRESS:
+                            deadline = self.wall_s() + timeout_s
+                            continue
+                        try:
+                            return Result(msg.result)
+                        except ValueError:
+                            return Result.FAILED
+                    if on_message is not None:
+                        on_message(msg)
+                    else:
+                        self._pending.append(msg)
+                self.sleep_s(0.002)
+        return Result.TIMEOUT
+
+    # The commands the service needs, with their parameters spelled out once.
+    def set_mode(self, mode: FlightMode, **kw) -> Result:
+        return self.command(Command.DO_SET_MODE,
+                            (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, int(mode)), **kw)
+
+    def arm(self, **kw) -> Result:
+        return self.command(Command.COMPONENT_ARM_DISARM, (1.0,), **kw)
+
+    def takeoff(self, altitude_m: float, **kw) -> Result:
+        return self.command(Command.NAV_TAKEOFF, (0, 0, 0, math.nan, math.nan, math.nan,
+                                                  float(altitude_m)), **kw)
+
+    def set_message_interval(self, stream: Stream, rate_hz: float, **kw) -> Result:
+        return self.command(Command.SET_MESSAGE_INTERVAL, (int(stream), 1e6 / rate_hz), **kw)
+

@@ -1,0 +1,153 @@
+"""Visit records and mission state, persisted so a restarted service resumes without losing a
+visit (docs/onboard.md, "State directory").
+
+One append-only file, `uav-<id>.jsonl`, in $STATE_DIRECTORY (as systemd's StateDirectory=
+sets it) or else the config's `state_dir`. Each record is one line: a JSON object, a TAB, and
+the CRC-32 of the JSON text in hex. Each append is flushed and fsync'ed before the call
+returns, so a record that was written survives a kill -9 or a power cut. On load, a line that
+fails its CRC or does not parse (a torn last write, a damaged sector) is skipped and counted,
+never fatal; the file is then reopened for appending after a fresh newline so the next record
+starts clean.
+
+Records:
+  {"type": "visit", "target_id": j, "start_s": a, "end_s": b}   (a visit, or its growth)
+  {"type": "mission", "phase": "...", "t_s": t}                 (started, ended, ...)
+Visits are merged by interval union on load, so repeats of a growing visit are harmless.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import zlib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from autonomy.coverage import Visit, merge_visits
+from autonomy.errors import UserError
+
+
+class StoreError(UserError):
+    """The state directory cannot be created or written."""
+
+
+@dataclass(frozen=True)
+class LoadedState:
+    visits: dict[int, tuple[Visit, ...]] = field(default_factory=dict)
+    phases: tuple[tuple[str, float], ...] = ()
+    records: int = 0
+    skipped: int = 0            # corrupt or truncated lines
+
+    @property
+    def last_phase(self) -> str | None:
+        return self.phases[-1][0] if self.phases else None
+
+
+def _line(record: dict) -> bytes:
+    text = json.dumps(record, separators=(",", ":"), allow_nan=False)
+    return f"{text}\t{zlib.crc32(text.encode('utf-8')):08x}\n".encode("utf-8")
+
+
+def _parse(raw: bytes) -> dict | None:
+    try:
+        text, _, crc = raw.decode("utf-8").rstrip("\n").rpartition("\t")
+        if not text or int(crc, 16) != zlib.crc32(text.encode("utf-8")):
+            return None
+        record = json.loads(text)
+    except (UnicodeDecodeError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def _visit(record: dict) -> tuple[int, Visit] | None:
+    tid, a, b = record.get("target_id"), record.get("start_s"), record.get("end_s")
+    if not isinstance(tid, int) or isinstance(tid, bool) or tid < 0:
+        return None
+    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+               for x in (a, b)) or b < a:
+        return None
+    return tid, Visit(float(a), float(b))
+
+
+def state_dir(configured: Path, environ: dict[str, str] | None = None) -> Path:
+    """$STATE_DIRECTORY (its first entry: systemd may list several, ':'-separated) else the
+    configured directory."""
+    env = os.environ if environ is None else environ
+    value = env.get("STATE_DIRECTORY", "")
+    return Path(value.split(":")[0]) if value else configured
+
+
+class MissionStore:
+    def __init__(self, directory: Path, uav_id: int, merge_gap_s: float = 0.0) -> None:
+        self.path = Path(directory) / f"uav-{uav_id}.jsonl"
+        self.merge_gap_s = merge_gap_s
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreError(f"state directory {str(self.path.parent)!r}: "
+                             f"{exc.strerror or exc}") from None
+        self.loaded = self._load()
+        try:
+            self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise StoreError(f"cannot write {str(self.path)!r}: {exc.strerror or exc}") from None
+        if self._ends_mid_line():
+            self._write(b"\n")    # a torn tail: start the next record on a line of its own
+        self.appended = 0
+
+    def _ends_mid_line(self) -> bool:
+        size = self.path.stat().st_size
+        if size == 0:
+            return False
+        with open(self.path, "rb") as f:
+            f.seek(size - 1)
+            return f.read(1) != b"\n"
+
+    def _load(self) -> LoadedState:
+        if not self.path.exists():
+            return LoadedState()
+        visits: dict[int, list[Visit]] = {}
+        phases: list[tuple[str, float]] = []
+        records = skipped = 0
+        try:
+            data = self.path.read_bytes()
+        except OSError as exc:
+            raise StoreError(f"cannot read {str(self.path)!r}: {exc.strerror or exc}") from None
+        for raw in data.split(b"\n"):
+            if not raw:
+                continue
+            record = _parse(raw)
+            kind = record.get("type") if record else None
+            if kind == "visit" and (v := _visit(record)) is not None:
+                visits.setdefault(v[0], []).append(v[1])
+            elif (kind == "mission" and isinstance(record.get("phase"), str)
+                  and isinstance(record.get("t_s"), (int, float))):
+                phases.append((record["phase"], float(record["t_s"])))
+            else:
+                skipped += 1
+                continue
+            records += 1
+        return LoadedState({t: tuple(merge_visits(vs, self.merge_gap_s))
+                            for t, vs in visits.items()}, tuple(phases), records, skipped)
+
+    def _write(self, data: bytes) -> None:
+        try:
+            os.write(self._fd, data)
+            os.fsync(self._fd)
+        except OSError as exc:
+            raise StoreError(f"cannot write {str(self.path)!r}: {exc.strerror or exc}") from None
+
+    def append_visit(self, target_id: int, start_s: float, end_s: float) -> None:
+        self._write(_line({"type": "visit", "target_id": int(target_id),
+                           "start_s": float(start_s), "end_s": float(end_s)}))
+        self.appended += 1
+
+    def append_phase(self, phase: str, t_s: float) -> None:
+        self._write(_line({"type": "mission", "phase": phase, "t_s": float(t_s)}))
+        self.appended += 1
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
