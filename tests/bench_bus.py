@@ -1,6 +1,6 @@
 """Fleet-bus figures for docs/performance.md (run by hand, not collected by pytest):
 
-    /tmp/venv/bin/python tests/bench_bus.py [--trials 5] [--seconds 10]
+    /tmp/venv/bin/python tests/bench_bus.py [--trials 5] [--seconds 10] [--uavs 10]
 
 Prints codec cost per message, state delivery latency between two processes on loopback, and
 presence-loss detection times after kill -9 and SIGSTOP (lease of config/zenoh/sitl-peer.json5).
@@ -42,25 +42,28 @@ def bench_codec() -> None:
               f"decode+validate {dec * 1e6:.1f} us")
 
 
-def bench_latency(seconds: float) -> None:
+def bench_latency(seconds: float, uavs: int, rate_hz: float) -> None:
     fleet, port = fleet_name(), free_port()
     lags: list[float] = []
-    # Epoch 0: the peer stamps t_s with its wall clock, so receive time - t_s is the latency.
+    # Epoch 0: the peers stamp t_s with their wall clock, so receive time - t_s is the latency.
     handlers = Handlers(on_uav_state=lambda s: lags.append(time.time() - s.t_s))
     config = BusConfig(SITL_CONFIG, fleet=fleet, listen=(endpoint(port),), connect=())
-    with FleetBus(config, ObserverRole(), now_s=time.time, handlers=handlers):
-        peer = Peer(fleet, 1, 0.0, connect=port, rate_hz=20.0)
+    with FleetBus(config, ObserverRole(), now_s=time.time, handlers=handlers) as bus:
+        peers = [Peer(fleet, k, 0.0, connect=port, rate_hz=rate_hz) for k in range(1, uavs + 1)]
         try:
-            peer.wait_ready()
+            for peer in peers:
+                peer.wait_ready()
+            wait_for(lambda: len(bus.alive_uavs()) == uavs, 20.0)
             time.sleep(1.0)
             lags.clear()
             time.sleep(seconds)
         finally:
-            peer.stop()
+            for peer in peers:
+                peer.stop()
     ms = np.array(lags) * 1e3
-    print(f"state delivery, 2 processes on loopback, 20 Hz x {seconds:.0f} s: n={len(ms)}, "
-          f"p50 {np.percentile(ms, 50):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms, "
-          f"max {ms.max():.2f} ms")
+    print(f"state delivery, {uavs} UAV processes -> 1 observer on loopback, {rate_hz:g} Hz each "
+          f"x {seconds:.0f} s: n={len(ms)}, p50 {np.percentile(ms, 50):.2f} ms, "
+          f"p99 {np.percentile(ms, 99):.2f} ms, max {ms.max():.2f} ms")
 
 
 def bench_presence(trials: int) -> None:
@@ -89,9 +92,11 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--trials", type=int, default=5)
     p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--uavs", type=int, default=10)
     args = p.parse_args()
     bench_codec()
-    bench_latency(args.seconds)
+    bench_latency(args.seconds, 1, 20.0)
+    bench_latency(args.seconds, args.uavs, 5.0)
     bench_presence(args.trials)
 
 
