@@ -12,7 +12,8 @@ gains and every output clamped to the unicycle limits of eq. 2:
   the target is ahead (|e| < 90 deg) and backwards when it is behind:
   v = min(K_pos * distance, V_max) * cos(e), omega = K_yaw * e (or e - 180 deg backing up);
   within WP_RADIUS_M it stops (and turns to the target yaw if one was given).
-* altitude: climb = K_alt * (target up - up), from takeoff, position targets and RTL.
+* altitude: climb = K_alt * (target up - up), from takeoff, position targets and RTL; the last
+  tick (error within the climb limit x dt) lands exactly on the target height.
 """
 
 from __future__ import annotations
@@ -100,8 +101,9 @@ class Autopilot:
     """Mutable but deterministic: the same inputs at the same sim times give the same outputs."""
 
     def __init__(self, sysid: int, params: ParamStore, schedule: TelemetrySchedule,
-                 home: Home, start: Pose, base_model: VehicleModel):
+                 home: Home, start: Pose, base_model: VehicleModel, dt_s: float = 0.1):
         self.sysid = sysid
+        self.dt_s = dt_s                # the physics tick the commands are held for
         self.params = params
         self.schedule = schedule
         self.home = home
@@ -399,8 +401,13 @@ class Autopilot:
                           state, model), events
 
     def _climb_to(self, up_m: float, state: VehicleState, model: VehicleModel) -> float:
-        rate = self.params["UNI_ALT_P"] * (up_m - state.up_m)
-        return max(-model.max_climb_rate_m_s, min(model.max_climb_rate_m_s, rate))
+        error = up_m - state.up_m
+        limit = model.max_climb_rate_m_s
+        if abs(error) <= limit * self.dt_s:
+            # Finish on the target height exactly instead of approaching it forever: the
+            # planner's altitude z is where the world answers sun queries fastest.
+            return error / self.dt_s
+        return max(-limit, min(limit, self.params["UNI_ALT_P"] * error))
 
     def _velocity(self, target: VelocityTarget, state: VehicleState) -> UnicycleCommand:
         h = state.heading_rad

@@ -8,6 +8,7 @@ streaming setpoints, reporting how far its physics fell behind the shared clock.
 
 from __future__ import annotations
 
+import os
 import re
 import socket
 import subprocess
@@ -137,6 +138,7 @@ def _process_run(scenario_path: Path, speedup: float, wall_s: float) -> dict[str
         0.1)
     hb = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
     period = 0.1 / speedup
+    cpu0_s = _cpu_seconds(proc.pid)          # after start-up (imports, scenario, world)
     began = time.monotonic()
     k = 0
     while time.monotonic() - began < wall_s:
@@ -148,6 +150,7 @@ def _process_run(scenario_path: Path, speedup: float, wall_s: float) -> dict[str
     stop.set()
     reader.join()
     elapsed = time.monotonic() - began
+    cpu_s = _cpu_seconds(proc.pid) - cpu0_s
     proc.terminate()
     _, err = proc.communicate(timeout=20)
     gs.close()
@@ -156,7 +159,17 @@ def _process_run(scenario_path: Path, speedup: float, wall_s: float) -> dict[str
         raise RuntimeError(f"vehicle stats line missing: {err.strip()[-300:]}")
     return {"sim_s": float(m.group(1)), "ticks": float(m.group(2)),
             "frames": float(m.group(3)), "max_lag_s": float(m.group(4)),
-            "wall_s": elapsed, "received": float(received[0]), "sent": float(k)}
+            "wall_s": elapsed, "received": float(received[0]), "sent": float(k),
+            "cpu_s": cpu_s}
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc; NaN elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def run(quick: bool) -> list[str]:
@@ -181,5 +194,7 @@ def run(quick: bool) -> list[str]:
             lines.append(
                 f"  process at {speedup:.0f}x with 10 Hz setpoints: {r['ticks'] / r['wall_s']:,.0f}"
                 f" ticks/s, {r['frames'] / r['wall_s']:,.0f} frames/s out, sim/wall "
-                f"{achieved:,.0f}x, max lag behind the clock {r['max_lag_s']:.2f} sim s")
+                f"{achieved:,.0f}x, max lag behind the clock {r['max_lag_s']:.2f} sim s, "
+                f"vehicle CPU {r['cpu_s'] / r['wall_s']:.0%} of a core "
+                f"({achieved * r['wall_s'] / r['cpu_s']:,.0f} sim s per CPU s)")
     return lines
