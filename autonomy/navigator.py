@@ -245,6 +245,8 @@ class Navigator:
         by_id = {t.target_id: t for t in targets}
         began = self.clock()
         plans = self._plans(own, [by_id[tid].trajectory for tid in cands]) if cands else ()
+        # The view's id is the target's identity, whatever id its trajectory carries.
+        plans = tuple(replace(p, target_id=tid) for p, tid in zip(plans, cands))
         stats = _count(st.stats, plans, self.clock() - began)
         gammas = {tid: uncertainty(t_s, fleet.last_visit_s.get(tid), self.settings)
                   for tid in cands}
@@ -288,7 +290,7 @@ class Navigator:
         if target is None:
             return replace(st, mode=Mode.DECIDE, nn=None, plan=None)
         began = self.clock()
-        plan = self._plan(own, target.trajectory)
+        plan = replace(self._plan(own, target.trajectory), target_id=target.target_id)
         stats = _count(st.stats, (plan,), self.clock() - began)
         if not plan.found:
             # The NN is out of reach from here: choose afresh (possibly the same one later).

@@ -44,9 +44,11 @@ class _Grid:
 
     def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         nx, ny = self.free.shape
-        # Anything outside D (or NaN) lands on the False border.
-        i = np.clip((x - self.east0_m) / self.cell_m + 1.0, 0.0, nx - 1).astype(np.intp)
-        j = np.clip((y - self.north0_m) / self.cell_m + 1.0, 0.0, ny - 1).astype(np.intp)
+        # Anything outside D (or not finite) lands on the False border.
+        fi = np.nan_to_num((x - self.east0_m) / self.cell_m + 1.0, nan=-1.0)
+        fj = np.nan_to_num((y - self.north0_m) / self.cell_m + 1.0, nan=-1.0)
+        i = np.clip(fi, 0.0, nx - 1).astype(np.intp)
+        j = np.clip(fj, 0.0, ny - 1).astype(np.intp)
         return self.free[i, j]
 
 

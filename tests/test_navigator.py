@@ -243,3 +243,20 @@ def test_a_uav_starting_in_shadow_flies_out_of_it():
     lit = [legal(world, e[1][0]) for e in log if e[0] == "state"]
     assert lit[-1], "out of the shadow"
     assert any(i == 0 and e.kind is EventKind.CHOSE for i, e in log if i != "state")
+
+
+def test_garbage_inputs_do_not_crash_and_the_command_is_safe():
+    world, trajs, sc = open_world_with_targets()
+    nav = Navigator(0, world, MODEL, R, sc.planner, np.random.default_rng(0))
+    nan = float("nan")
+    # Own position not finite: nothing can be planned; the command is a finite hover/turn.
+    out = nav.update(0.0, state(nan, 300.0), FleetView(), views(trajs, 0.0))
+    assert out.mode is Mode.FALLBACK
+    assert all(math.isfinite(v) for v in (out.command.speed_m_s, out.command.yaw_rate_rad_s))
+    # A target reported at NaN, a visit time for an unknown target, no targets at all.
+    nav = Navigator(0, world, MODEL, R, sc.planner, np.random.default_rng(0))
+    bad = [TargetView(9, nan, nan, trajs[0])] + views(trajs[1:], 0.0)
+    out = nav.update(0.0, state(300.0, 300.0), FleetView(last_visit_s={77: 5.0}), bad)
+    assert out.mode in (Mode.PURSUE, Mode.FALLBACK)
+    out = nav.update(1.0, state(300.0, 300.0, t=1.0), FleetView(), [])
+    assert all(math.isfinite(v) for v in (out.command.speed_m_s, out.command.yaw_rate_rad_s))
