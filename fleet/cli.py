@@ -18,6 +18,7 @@ from autonomy.errors import UserError
 # name -> module; the order is the order `sunpatrol --help` lists them in.
 COMMANDS: dict[str, str] = {
     "sim": "fleet.cli_sim",
+    "record": "fleet.cli_record",
     "simulate": "autonomy.cli_simulate",
     "evaluate": "autonomy.cli_evaluate",
     "check": "autonomy.cli_check",

@@ -1,0 +1,526 @@
+"""The SITL fleet launcher behind `sunpatrol sim`: every process of a run, on one clock.
+
+Processes (each in its own process group, output to `DIR/logs/<name>.log`):
+
+    recorder      sunpatrol record    zenoh hub (listens on a free port) + GCS UDP port
+    targets       sunpatrol targets   zenoh peer -> hub
+    vehicle-<id>  sunpatrol vehicle   MAVLink udpin:<free port>, GCS udpout -> recorder
+    onboard-<id>  sunpatrol onboard   MAVLink udpout -> its vehicle, zenoh peer -> hub
+
+All get the same epoch (a Unix time a few seconds ahead, so that they are all up when sim time
+0 comes) and speed-up, so their SimClocks agree without talking. Ports come from the kernel
+(bind to port 0); zenoh peers find each other through the hub's endpoint and gossip.
+
+The run ends when the recorder has written report.json (it stops by itself at T); the
+vehicles and the target emulator stop at T too (--duration); the onboard services are then
+sent SIGTERM. Any process that dies before its time, or a recorder that does not finish, fails
+the run with a one-line reason; so does a broken safety rule in the report. SIGINT/SIGTERM to
+the launcher stops every child: SIGTERM to its process group, SIGKILL after a grace period,
+recorder last so that it closes a valid partial run directory.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TextIO
+
+import yaml
+
+from autonomy.errors import UserError
+from autonomy.rundir import REPORT_FILE, SCENARIO_FILE, write_json_atomic
+from autonomy.scenario import Scenario
+from autonomy.scenario_load import scenario_to_dict
+from fleet.progress import FleetProgress, result_table
+
+SITL_DIR = "sitl"          # generated configs of the run (scenario, zenoh, onboard)
+LOGS_DIR = "logs"
+TLOGS_DIR = "tlogs"
+STOP_GRACE_WALL_S = 5.0    # SIGTERM -> SIGKILL
+# Telemetry every row of the recorder needs, at its 4 Hz row rate (sim time). The onboard
+# service may ask for more (SET_MESSAGE_INTERVAL); it cannot ask for less than it needs.
+RECORDER_RATES = ("LOCAL_POSITION_NED=4", "ATTITUDE=4", "BATTERY_STATUS=4",
+                  "NAMED_VALUE_FLOAT=4", "SYSTEM_TIME=1")
+# Wall seconds a process needs to import and open its links on a loaded 2-core machine.
+START_DELAY_BASE_S = 2.0
+START_DELAY_PER_PROCESS_S = 0.45
+# After T (wall seconds): time for the recorder to write its last rows, report and plots.
+FINISH_TIMEOUT_WALL_S = 60.0
+EXIT_FAILED, EXIT_INTERRUPTED = 1, 130
+
+
+@dataclass(frozen=True)
+class LaunchConfig:
+    scenario: Scenario                  # as run (seed resolved)
+    scenario_file: str                  # what the user named ("<embedded reference>" if none)
+    out_dir: Path
+    zenoh_config_file: Path             # base peer configuration (endpoints are replaced)
+    speedup: float = 20.0
+    tlog: bool = False
+    plots: bool = True
+    vehicle_dt_s: float = 0.25          # the emulators' physics tick = the in-process dt
+    start_delay_s: float | None = None  # None: from the number of processes
+    fleet: str = "sitl"
+    onboard_command: tuple[str, ...] | None = None   # None: `sunpatrol onboard`
+    onboard_settings: dict = field(default_factory=dict)  # merged into each onboard.yaml
+    progress_stream: TextIO | None = None
+    show_progress: bool = True
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    popen: subprocess.Popen
+    log_path: Path
+    role: str                           # recorder | targets | vehicle | onboard
+    returncode: int | None = None
+    cpu_s: float = 0.0
+    max_rss_kb: int = 0
+    signalled: bool = False             # we asked it to stop
+    ended_wall_s: float | None = None
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+
+class LaunchFailed(Exception):
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    """A port the kernel just handed out on 127.0.0.1 (released at once for the child to
+    bind; the kernel does not hand it out again soon)."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def prepare_out_dir(out_dir: Path) -> None:
+    """The run-directory rule of autonomy.rundir (empty, or an earlier run directory), applied
+    before anything is written; the stale logs of an earlier run go too."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UserError(f"{out_dir}: exists and is not a directory")
+    if out_dir.is_dir():
+        entries = [p for p in out_dir.iterdir() if not p.name.startswith(".")]
+        if entries and not (out_dir / SCENARIO_FILE).exists():
+            raise UserError(f"{out_dir}: directory is not empty and is not a run directory; "
+                            "choose a new --out")
+        (out_dir / REPORT_FILE).unlink(missing_ok=True)
+        for stale in [*(out_dir / LOGS_DIR).glob("*.log"), *(out_dir / TLOGS_DIR).glob("*.tlog")]:
+            stale.unlink()
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{out_dir}: cannot create the run directory: {exc.strerror}") from exc
+
+
+def write_zenoh_config(base: Path, path: Path, listen: list[str], connect: list[str]) -> Path:
+    import zenoh
+
+    try:
+        config = zenoh.Config.from_file(str(base))
+        config.insert_json5("listen/endpoints", json.dumps(listen))
+        config.insert_json5("connect/endpoints", json.dumps(connect))
+    except zenoh.ZError as exc:
+        raise UserError(f"{base}: not a valid zenoh configuration: {exc}") from None
+    path.write_text(str(config) + "\n", encoding="utf-8")
+    return path
+
+
+class NotifyListener:
+    """The sd_notify socket the children report readiness and status to (like systemd's):
+    datagrams tagged with the sender's pid (SO_PASSCRED)."""
+
+    def __init__(self) -> None:
+        self._dir = tempfile.mkdtemp(prefix="sunpatrol-sim-")
+        self.path = os.path.join(self._dir, "notify")
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_PASSCRED, 1)
+        self.sock.bind(self.path)
+        self.sock.setblocking(False)
+
+    def receive(self) -> list[tuple[int | None, dict[str, str]]]:
+        out = []
+        ucred = struct.calcsize("3i")
+        while True:
+            try:
+                data, ancdata, _flags, _addr = self.sock.recvmsg(65536, socket.CMSG_SPACE(ucred))
+            except (BlockingIOError, InterruptedError):
+                return out
+            pid = None
+            for level, kind, cdata in ancdata:
+                if level == socket.SOL_SOCKET and kind == socket.SCM_CREDENTIALS:
+                    pid = struct.unpack("3i", cdata[:ucred])[0]
+            fields = {}
+            for line in data.decode("utf-8", "replace").splitlines():
+                key, sep, value = line.partition("=")
+                if sep:
+                    fields[key] = value
+            out.append((pid, fields))
+
+    def close(self) -> None:
+        self.sock.close()
+        try:
+            os.unlink(self.path)
+            os.rmdir(self._dir)
+        except OSError:
+            pass
+
+
+class Launcher:
+    def __init__(self, config: LaunchConfig):
+        self.config = config
+        self.children: list[Child] = []
+        self.stop_requested: int | None = None
+        self.epoch_unix_s = 0.0
+        self.status: dict = {}
+        self.recorder_ready = False
+        self.out = config.out_dir
+        self._notify: NotifyListener | None = None
+
+    # ------------------------------------------------------------ setup
+
+    @property
+    def n_processes(self) -> int:
+        return 2 + 2 * len(self.config.scenario.uavs)
+
+    def sim_now_s(self) -> float:
+        return (time.time() - self.epoch_unix_s) * self.config.speedup
+
+    def _prepare(self) -> dict:
+        c = self.config
+        prepare_out_dir(self.out)
+        # scenario.json first: from now on the directory is a run directory (autonomy.rundir).
+        write_json_atomic(self.out / SCENARIO_FILE, scenario_to_dict(c.scenario))
+        sitl, logs = self.out / SITL_DIR, self.out / LOGS_DIR
+        sitl.mkdir(exist_ok=True)
+        logs.mkdir(exist_ok=True)
+        if c.tlog:
+            (self.out / TLOGS_DIR).mkdir(exist_ok=True)
+        scenario_yaml = sitl / "scenario.yaml"
+        scenario_yaml.write_text(yaml.safe_dump(scenario_to_dict(c.scenario), sort_keys=False),
+                                 encoding="utf-8")
+        hub_port = free_port()
+        hub = f"tcp/127.0.0.1:{hub_port}"
+        hub_cfg = write_zenoh_config(c.zenoh_config_file, sitl / "zenoh-hub.json5", [hub], [])
+        peer_cfg = write_zenoh_config(c.zenoh_config_file, sitl / "zenoh-peer.json5",
+                                      ["tcp/127.0.0.1:0"], [hub])
+        return {"scenario": scenario_yaml, "hub_cfg": hub_cfg, "peer_cfg": peer_cfg,
+                "gcs_port": free_port(socket.SOCK_DGRAM)}
+
+    def _spawn(self, name: str, role: str, argv: list[str], env_extra: dict | None = None) -> Child:
+        log_path = self.out / LOGS_DIR / f"{name}.log"
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env_extra or {})}
+        log = open(log_path, "wb")
+        try:
+            popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log,
+                                     stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        except OSError as exc:
+            raise LaunchFailed(f"cannot start {name}: {exc.strerror}") from exc
+        finally:
+            log.close()
+        child = Child(name, argv, popen, log_path, role)
+        self.children.append(child)
+        return child
+
+    def _onboard_yaml(self, files: dict, uav_id: int) -> Path:
+        c = self.config
+        doc = {
+            "scenario": "scenario.yaml",
+            "zenoh": {"config": files["peer_cfg"].name, "fleet": c.fleet},
+            "state_dir": str((self.out / SITL_DIR / f"state-{uav_id}").resolve()),
+            "seed": c.scenario.seed,
+        }
+        for key, value in c.onboard_settings.items():
+            if isinstance(value, dict) and isinstance(doc.get(key), dict):
+                doc[key] = {**doc[key], **value}
+            else:
+                doc[key] = value
+        path = self.out / SITL_DIR / f"onboard-{uav_id}.yaml"
+        path.write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
+        return path
+
+    def _start_all(self, files: dict) -> None:
+        c = self.config
+        py = [sys.executable, "-m", "fleet.cli"]
+        delay = c.start_delay_s if c.start_delay_s is not None else (
+            START_DELAY_BASE_S + START_DELAY_PER_PROCESS_S * self.n_processes)
+        self.epoch_unix_s = time.time() + delay
+        clock = ["--epoch", repr(self.epoch_unix_s), "--speedup", repr(c.speedup)]
+        T = repr(c.scenario.duration_s)
+        self._notify = NotifyListener()
+        record = [*py, "record", "--scenario", str(files["scenario"]), "--out", str(self.out),
+                  "--gcs", f"udpin:127.0.0.1:{files['gcs_port']}",
+                  "--zenoh-config", str(files["hub_cfg"]), "--fleet", c.fleet,
+                  "--seed", str(c.scenario.seed), "--dt", repr(c.vehicle_dt_s), *clock]
+        if not c.plots:
+            record.append("--no-plots")
+        self._spawn("recorder", "recorder", record, {"NOTIFY_SOCKET": self._notify.path})
+        self._spawn("targets", "targets", [
+            *py, "targets", "--scenario", str(files["scenario"]),
+            "--zenoh-config", str(files["peer_cfg"]), "--fleet", c.fleet, *clock,
+            "--duration", T])
+        onboard = list(c.onboard_command) if c.onboard_command else [*py, "onboard"]
+        for uav in c.scenario.uavs:
+            port = free_port(socket.SOCK_DGRAM)
+            vehicle = [*py, "vehicle", "--id", str(uav.id), "--scenario", str(files["scenario"]),
+                       "--mavlink", f"udpin:127.0.0.1:{port}",
+                       "--gcs", f"udpout:127.0.0.1:{files['gcs_port']}",
+                       "--dt", repr(c.vehicle_dt_s), "--duration", T, *clock]
+            for rate in RECORDER_RATES:
+                vehicle += ["--rate", rate]
+            if c.tlog:
+                vehicle += ["--tlog", str(self.out / TLOGS_DIR / f"uav-{uav.id}.tlog")]
+            self._spawn(f"vehicle-{uav.id}", "vehicle", vehicle)
+            self._spawn(f"onboard-{uav.id}", "onboard", [
+                *onboard, "--config", str(self._onboard_yaml(files, uav.id)),
+                "--uav-id", str(uav.id), "--mavlink", f"udpout:127.0.0.1:{port}", *clock],
+                {"NOTIFY_SOCKET": self._notify.path})
+
+    # ------------------------------------------------------------ supervision
+
+    def _reap(self) -> list[Child]:
+        """Children that ended since the last call (their CPU time from wait4)."""
+        ended = []
+        for child in self.children:
+            if child.returncode is not None:
+                continue
+            try:
+                pid, status, usage = os.wait4(child.pid, os.WNOHANG)
+            except ChildProcessError:
+                pid, status, usage = child.pid, 0, None
+            if pid == 0:
+                continue
+            child.returncode = os.waitstatus_to_exitcode(status)
+            child.popen.returncode = child.returncode
+            child.ended_wall_s = time.time()
+            if usage is not None:
+                child.cpu_s = usage.ru_utime + usage.ru_stime
+                child.max_rss_kb = usage.ru_maxrss
+            ended.append(child)
+        return ended
+
+    def _check(self, ended: list[Child]) -> None:
+        T = self.config.scenario.duration_s
+        for child in ended:
+            rc = child.returncode
+            if child.signalled and rc in (0, -signal.SIGTERM, 128 + signal.SIGTERM):
+                continue
+            t = self.sim_now_s()
+            finished_in_time = child.role in ("vehicle", "targets") and t >= T - 1.0
+            if child.role == "recorder" and rc == 0 and (self.out / REPORT_FILE).exists():
+                continue
+            if rc == 0 and (finished_in_time or child.role == "onboard" and t >= T):
+                continue
+            last = _last_line(child.log_path)
+            when = f"at t={t:.1f} s" if t >= 0 else "before the start"
+            raise LaunchFailed(f"{child.name} exited with code {rc} {when}"
+                               f"{': ' + last if last else ''} (log: {child.log_path})")
+
+    def _poll_notify(self) -> None:
+        if self._notify is None:
+            return
+        recorder = next((c for c in self.children if c.role == "recorder"), None)
+        for pid, fields in self._notify.receive():
+            if recorder is not None and pid == recorder.pid:
+                if fields.get("READY") == "1":
+                    self.recorder_ready = True
+                if "STATUS" in fields:
+                    try:
+                        self.status = json.loads(fields["STATUS"])
+                    except ValueError:
+                        pass    # a status we cannot read only costs a progress update
+
+    def stop_children(self, roles: tuple[str, ...]) -> None:
+        targets = [c for c in self.children if c.role in roles and c.returncode is None]
+        for child in targets:
+            child.signalled = True
+            _killpg(child.pid, signal.SIGTERM)
+        deadline = time.monotonic() + STOP_GRACE_WALL_S
+        while time.monotonic() < deadline and any(c.returncode is None for c in targets):
+            self._reap()
+            time.sleep(0.02)
+        for child in targets:
+            if child.returncode is None:
+                _killpg(child.pid, signal.SIGKILL)
+        while any(c.returncode is None for c in targets):
+            self._reap()
+            time.sleep(0.01)
+        for child in targets:
+            _killpg(child.pid, signal.SIGKILL)   # anything its children left behind
+
+    def stop_all(self) -> None:
+        # Producers first, the recorder last so that it flushes what they sent.
+        self.stop_children(("onboard",))
+        self.stop_children(("vehicle", "targets"))
+        self.stop_children(("recorder",))
+
+    def orphans(self) -> list[str]:
+        left = []
+        for child in self.children:
+            try:
+                os.killpg(child.pid, 0)
+            except (ProcessLookupError, PermissionError):
+                continue
+            left.append(child.name)
+            _killpg(child.pid, signal.SIGKILL)
+        return left
+
+    def run(self, progress: FleetProgress | None) -> int:
+        c = self.config
+        T = c.scenario.duration_s
+        files = self._prepare()
+        self._start_all(files)
+        finish_deadline: float | None = None
+        recorder = self.children[0]
+        while True:
+            if self.stop_requested is not None:
+                raise KeyboardInterrupt
+            self._poll_notify()
+            ended = self._reap()
+            self._check(ended)
+            if progress is not None and self.status:
+                progress.update(self.status)
+            if recorder.returncode is not None:
+                return 0
+            now = self.sim_now_s()
+            if now >= T and finish_deadline is None:
+                finish_deadline = time.monotonic() + FINISH_TIMEOUT_WALL_S
+            if finish_deadline is not None and time.monotonic() > finish_deadline:
+                raise LaunchFailed(f"the recorder did not finish within "
+                                   f"{FINISH_TIMEOUT_WALL_S:.0f} s after the end of the mission "
+                                   f"(log: {recorder.log_path})")
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        if self._notify is not None:
+            self._notify.close()
+            self._notify = None
+
+    # ------------------------------------------------------------ after the run
+
+    def process_table(self) -> list[dict]:
+        rows = []
+        for child in self.children:
+            rows.append({"name": child.name, "role": child.role, "pid": child.pid,
+                         "returncode": child.returncode, "cpu_s": round(child.cpu_s, 3),
+                         "max_rss_mb": round(child.max_rss_kb / 1024.0, 1),
+                         "vehicle_max_lag_s": _max_lag(child.log_path)
+                         if child.role == "vehicle" else None})
+        return rows
+
+
+def _killpg(pgid: int, sig: int) -> None:
+    try:
+        os.killpg(pgid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+def _last_line(path: Path) -> str:
+    try:
+        lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return lines[-1][:200] if lines else ""
+
+
+_LAG_RE = re.compile(r"max lag (\d+(?:\.\d+)?) s")
+
+
+def _max_lag(path: Path) -> float | None:
+    try:
+        found = _LAG_RE.findall(path.read_text(errors="replace"))
+    except OSError:
+        return None
+    return float(found[-1]) if found else None
+
+
+def setpoint_gaps(out_dir: Path, scenario: Scenario) -> dict:
+    """From the vehicles' .tlogs: gaps between setpoints the vehicles received while the
+    mission ran (sim seconds), p99 and max per UAV."""
+    import numpy as np
+
+    from fleet.mavlink_gcs import setpoint_times_from_tlog
+
+    per_uav = {}
+    for uav in scenario.uavs:
+        path = out_dir / TLOGS_DIR / f"uav-{uav.id}.tlog"
+        if not path.exists():
+            continue
+        times = np.array(setpoint_times_from_tlog(path))
+        gaps = np.diff(times) if len(times) > 1 else np.zeros(0)
+        per_uav[str(uav.id)] = {
+            "setpoints": int(len(times)),
+            "gap_p50_s": float(np.percentile(gaps, 50)) if len(gaps) else None,
+            "gap_p99_s": float(np.percentile(gaps, 99)) if len(gaps) else None,
+            "gap_max_s": float(gaps.max()) if len(gaps) else None,
+        }
+    return per_uav
+
+
+def main(config: LaunchConfig) -> int:
+    stream = config.progress_stream if config.progress_stream is not None else sys.stderr
+    launcher = Launcher(config)
+    progress = FleetProgress(config.scenario, stream) if config.show_progress else None
+
+    def on_signal(signum, _frame) -> None:
+        launcher.stop_requested = signum
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    began = time.monotonic()
+    reason: str | None = None
+    code = 0
+    try:
+        try:
+            launcher.run(progress)
+        except LaunchFailed as exc:
+            reason, code = exc.reason, EXIT_FAILED
+        except KeyboardInterrupt:
+            reason, code = "interrupted", EXIT_INTERRUPTED
+        finally:
+            launcher.stop_all()
+            if progress is not None:
+                progress.close()
+        left = launcher.orphans()
+        if left and reason is None:
+            reason, code = f"processes left behind and killed: {', '.join(left)}", EXIT_FAILED
+    finally:
+        launcher.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    wall_s = time.monotonic() - began
+    report_path = config.out_dir / REPORT_FILE
+    processes = launcher.process_table()
+    report = None
+    if report_path.exists():
+        report = json.loads(report_path.read_text())
+        sitl = report.setdefault("sitl", {})
+        sitl["processes"] = processes
+        sitl["speedup"] = config.speedup
+        sitl["launcher_wall_s"] = wall_s
+        sitl["scenario_file"] = config.scenario_file
+        if config.tlog:
+            sitl["setpoint_gaps"] = setpoint_gaps(config.out_dir, config.scenario)
+        write_json_atomic(report_path, report)
+        if reason is None and sitl.get("safety"):
+            reason, code = "safety rule broken: " + "; ".join(sitl["safety"]), EXIT_FAILED
+    print(result_table(config.scenario, report, processes, wall_s), file=sys.stdout)
+    print(f"run directory: {config.out_dir}", file=sys.stdout, flush=True)
+    if reason is not None:
+        print(f"sunpatrol sim: {reason}", file=sys.stderr, flush=True)
+    return code

@@ -1,0 +1,99 @@
+"""What `sunpatrol sim` shows: a live status line while the fleet flies (from the recorder's
+STATUS notifications) and the result table at the end.
+
+On a terminal the line is redrawn in place; otherwise (a log, CI) one line is printed per 10 %
+of the mission so logs stay short.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence, TextIO
+
+from autonomy.scenario import Scenario
+
+
+def status_line(status: dict) -> str:
+    t, T = status.get("t_s", 0.0), status.get("duration_s", 0.0)
+    battery = " ".join(f"U{u}:{b:.0f}%" for u, b in zip(status.get("uavs", ()),
+                                                         status.get("battery_pct", ())))
+    return (f"t={t:5.0f}/{T:.0f} s  visits {status.get('visits', 0):3d}  max revisit "
+            f"{status.get('max_revisit_s', 0.0):5.0f} s  battery {battery}")
+
+
+class FleetProgress:
+    def __init__(self, scenario: Scenario, stream: TextIO):
+        self.stream = stream
+        self.duration_s = scenario.duration_s
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self._shown_bucket = -1
+        self._last = ""
+        self._drawn = False
+
+    def update(self, status: dict) -> None:
+        line = status_line(status)
+        if line == self._last:
+            return
+        self._last = line
+        if self.tty:
+            self.stream.write(f"\rsim {line}\033[K")
+            self._drawn = True
+        else:
+            fraction = status.get("t_s", 0.0) / self.duration_s if self.duration_s else 1.0
+            bucket = int(math.floor(max(0.0, min(1.0, fraction)) * 10))
+            if bucket <= self._shown_bucket:
+                return
+            self._shown_bucket = bucket
+            self.stream.write(f"sim {line}\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty and self._drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _fmt(value, spec: str = ".1f", none: str = "-") -> str:
+    if value is None:
+        return none
+    return format(value, spec)
+
+
+def result_table(scenario: Scenario, report: dict | None, processes: Sequence[dict],
+                 wall_s: float) -> str:
+    """The end-of-run summary: mission figures, per UAV, per target, per process."""
+    lines = []
+    if report is None:
+        lines.append(f"{scenario.name}: no report (the run did not finish); "
+                     f"{wall_s:.1f} s wall")
+    else:
+        sitl = report.get("sitl", {})
+        speed = scenario.duration_s / wall_s if wall_s > 0 else math.inf
+        lines.append(f"{scenario.name}: seed {report['seed']}, SITL x{sitl.get('speedup', '?')}"
+                     f" ({speed:.1f}x real time over {wall_s:.1f} s wall, all processes): max "
+                     f"revisit {report['max_revisit_s']:.1f} s, mean "
+                     f"{report['mean_revisit_s']:.1f} s, collisions {report['collisions']}")
+        lines.append(f"{'UAV':>4} {'dist m':>8} {'used Wh':>8} {'harv Wh':>8} {'min Wh':>7} "
+                     f"{'final Wh':>8} {'shadow s':>8} {'min sep m':>9}")
+        for u in report["uavs"]:
+            lines.append(f"{u['id']:>4} {u['distance_m']:8.0f} {u['energy_used_j'] / 3600:8.2f} "
+                         f"{u['energy_harvested_j'] / 3600:8.2f} "
+                         f"{u['min_battery_j'] / 3600:7.2f} {u['final_energy_j'] / 3600:8.2f} "
+                         f"{u['shadow_time_s']:8.1f} {_fmt(u['min_separation_m'], '.0f'):>9}")
+        lines.append(f"{'tgt':>4} {'visits':>6} {'revisit s':>9} {'gap w/ ends s':>13}")
+        for t in report["targets"]:
+            lines.append(f"{t['id']:>4} {t['visits']:6d} {t['revisit_s']:9.1f} "
+                         f"{t['max_gap_with_ends_s']:13.1f}")
+        gaps = sitl.get("setpoint_gaps") or {}
+        if gaps:
+            worst = max((g["gap_p99_s"] or 0.0) for g in gaps.values())
+            longest = max((g["gap_max_s"] or 0.0) for g in gaps.values())
+            lines.append(f"setpoint gaps (sim s): p99 {worst:.2f}, max {longest:.2f}")
+        for rule in sitl.get("safety", []):
+            lines.append(f"SAFETY: {rule}")
+    if processes:
+        lines.append(f"{'process':<14} {'rc':>4} {'CPU s':>7} {'RSS MB':>7} {'lag s':>6}")
+        for p in processes:
+            lines.append(f"{p['name']:<14} {_fmt(p['returncode'], 'd'):>4} {p['cpu_s']:7.2f} "
+                         f"{p['max_rss_mb']:7.1f} {_fmt(p['vehicle_max_lag_s'], '.2f'):>6}")
+    return "\n".join(lines)

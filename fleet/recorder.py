@@ -1,0 +1,641 @@
+"""The SITL fleet recorder: the run directory of `sunpatrol simulate` (docs/outputs.md), built
+from what actually crossed the wire.
+
+Sources:
+- MAVLink: every vehicle emulator's GCS link (`--gcs udpout:127.0.0.1:PORT`), all on one UDP
+  port, told apart by system id: positions, attitude, battery voltage, solar power, sunlight,
+  building-entry counter, status texts.
+- zenoh (an observer on the fleet bus): target states with their predicted paths, the UAVs'
+  claims and their visit reports, UAV states and presence.
+
+Tracks are written on the same fixed grid as the in-process simulator (t_k = k dt), each row as
+soon as every vehicle has reported past t_k (or has been silent for a while: its last values are
+held). Coverage (Definition 1) is evaluated on those rows by the recorder itself, exactly as
+`simulate` does; the UAVs' own zenoh visit reports are kept beside it in report.json's `sitl`
+block. An interrupted recorder closes its CSVs and writes no report.json, so the directory is a
+valid partial run (docs/outputs.md, "Interrupted runs").
+
+Readiness and progress go to $NOTIFY_SOCKET (sd_notify: READY=1 once both links are open,
+then STATUS=<json> about twice a wall second), which is how `sunpatrol sim` shows progress.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import math
+import os
+import select
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from autonomy.coverage import Visit, max_gap_with_ends_s, merge_visits, revisit_time
+from autonomy.mission import (MERGE_GAP_FACTOR, MissionResult, PlannerStats, TargetSummary,
+                              UavSummary, check_time_step, coverage_matrix, report_dict)
+from autonomy.rundir import EventRecord, RunWriter, TargetSample, UavSample, VisitRecord
+from autonomy.scenario import Scenario
+from autonomy.scenario_load import scenario_to_dict
+from autonomy.world import World
+from fleet import mavlink_gcs as gcs
+from fleet.bus import BusConfig, FleetBus, Handlers, ObserverRole
+from fleet.schema import Claim, TargetState, UavState, VisitEvent
+from sim_bridge.clock import SimClock
+
+DEFAULT_DT_S = 0.25
+# A UAV counts as surveying (Definition 1) only at its survey altitude: on the ground and while
+# climbing the camera footprint is not the paper's.
+ALTITUDE_TOLERANCE_M = 5.0
+# A vehicle silent for this long (wall seconds) no longer holds back the rows: its last values
+# are held (a dead emulator must not freeze the recording).
+SILENT_WALL_S = 1.5
+STATUS_PERIOD_WALL_S = 0.5
+DEFAULT_NOMINAL_VOLTAGE_V = 22.2    # the emulator's BATT_VOLT_NOM default (sim_bridge.params)
+MAX_DATAGRAMS_PER_POLL = 512
+NAMED_SOLAR, NAMED_SUNLIT, NAMED_BLDG = "SOLAR_W", "SUNLIT", "BLDG_HITS"
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    scenario: Scenario                     # as run (seed and policy resolved)
+    out_dir: Path
+    gcs_host: str                          # the UDP address every emulator's --gcs sends to
+    gcs_port: int
+    bus: BusConfig
+    epoch_unix_s: float
+    speedup: float = 1.0
+    dt_s: float = DEFAULT_DT_S
+    sysids: tuple[int, ...] = ()           # per scenario UAV, in order (default: id + 1)
+    nominal_voltage_v: float = DEFAULT_NOMINAL_VOLTAGE_V
+    scenario_file: str | None = None
+    plots: bool = True
+    end_grace_wall_s: float = 1.0          # after T: late visit reports still count
+    extra_report: dict = field(default_factory=dict)
+
+
+class _Notify:
+    """sd_notify datagrams to $NOTIFY_SOCKET; a no-op without it."""
+
+    def __init__(self) -> None:
+        address = os.environ.get("NOTIFY_SOCKET", "")
+        self._address = ("\0" + address[1:]) if address.startswith("@") else address
+        self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) if address else None
+
+    def send(self, text: str) -> None:
+        if self._sock is not None:
+            try:
+                self._sock.sendto(text.encode("utf-8"), self._address)
+            except OSError:
+                pass    # nobody listening any more: progress is best effort
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+
+
+class _Series:
+    """Time-stamped samples of one quantity, read in increasing time (sample-and-hold)."""
+
+    def __init__(self) -> None:
+        self.t: list[float] = []
+        self.v: list[tuple] = []
+
+    def add(self, t_s: float, value: tuple) -> None:
+        if self.t and t_s < self.t[-1]:
+            return      # UDP may reorder: an older sample than the newest adds nothing
+        if self.t and t_s == self.t[-1]:
+            self.v[-1] = value
+            return
+        self.t.append(t_s)
+        self.v.append(value)
+
+    @property
+    def last_t(self) -> float:
+        return self.t[-1] if self.t else -math.inf
+
+    def held(self, t_s: float) -> tuple | None:
+        i = bisect.bisect_right(self.t, t_s + 1e-6)
+        return self.v[i - 1] if i else None
+
+    def interpolated(self, t_s: float) -> tuple | None:
+        i = bisect.bisect_right(self.t, t_s + 1e-6)
+        if i == 0:
+            return None
+        t0 = self.t[i - 1]
+        if abs(t0 - t_s) <= 1e-6 or i == len(self.t):
+            return self.v[i - 1]
+        t1 = self.t[i]
+        w = (t_s - t0) / (t1 - t0)
+        a, b = self.v[i - 1], self.v[i]
+        return tuple(x + w * (y - x) for x, y in zip(a, b))
+
+
+class _Vehicle:
+    """What one autopilot has told the GCS link."""
+
+    def __init__(self) -> None:
+        self.boot_offset_s = 0.0      # sim time = boot time + offset (from SYSTEM_TIME)
+        self.position = _Series()     # (east, north, up, vel_east, vel_north)
+        self.attitude = _Series()     # (heading, yaw rate)
+        self.energy = _Series()       # (energy_j,)
+        self.solar = _Series()
+        self.sunlit = _Series()
+        self.building_hits = 0
+        self.consumed_j: float | None = None
+        self.empty_reports = 0
+        self.last_t_s = -math.inf
+        self.last_wall_s = -math.inf
+        self.mode: int | None = None
+        self.armed = False
+
+
+@dataclass(frozen=True)
+class _Pending:
+    t_s: float
+    event: EventRecord
+
+
+class FleetRecorder:
+    """The bookkeeping: typed telemetry and bus payloads in, run-directory rows out. No
+    sockets; `main` feeds it. zenoh callbacks may call the `on_*` methods from other threads."""
+
+    def __init__(self, config: RecorderConfig, writer: RunWriter | None, world: World):
+        self.config = config
+        self.scenario = s = config.scenario
+        self.writer = writer
+        self.world = world
+        check_time_step(s.duration_s, config.dt_s)
+        self.n_rows = int(round(s.duration_s / config.dt_s)) + 1
+        sysids = config.sysids or tuple(u.id + 1 for u in s.uavs)
+        self.index_of_sysid = {sid: i for i, sid in enumerate(sysids)}
+        self.vehicles = [_Vehicle() for _ in s.uavs]
+        self.radius = np.array([u.footprint_radius_m for u in s.uavs], dtype=float)
+        self.target_index = {t.id: j for j, t in enumerate(s.targets)}
+        self.uav_index = {u.id: i for i, u in enumerate(s.uavs)}
+        self._lock = threading.Lock()
+        self._targets: list[tuple[float, np.ndarray] | None] = [None] * len(s.targets)
+        self._target_series: list[list[tuple[float, np.ndarray]]] = [[] for _ in s.targets]
+        self._claims: dict[int, int | None] = {}
+        self._events: list[_Pending] = []
+        self._reported: list[list[Visit]] = [[] for _ in s.targets]
+        self._uav_states: dict[int, UavState] = {}
+        self._target_wall_s = -math.inf
+        self._alive: set[int] = set()
+        self.bus_messages = 0
+        n_u, n_t = len(s.uavs), len(s.targets)
+        self.rows_written = 0
+        self.hist = np.zeros((self.n_rows, n_u, 9))   # east north up v omega energy solar sunlit heading
+        self.target_xy = np.zeros((self.n_rows, n_t, 2))
+        self.coverage = np.zeros((self.n_rows, n_t), dtype=bool)
+        self._open_since = np.full((n_u, n_t), np.nan)
+        self._last_visit: list[float | None] = [None] * n_t
+        self.shadow_entries = [0] * n_u
+        self.link_visits = 0
+
+    # ------------------------------------------------------------ MAVLink side
+
+    def on_telemetry(self, item: gcs.Telemetry, wall_s: float) -> None:
+        i = self.index_of_sysid.get(item.sysid)
+        if i is None:
+            return
+        v = self.vehicles[i]
+        v.last_wall_s = wall_s
+        if isinstance(item, gcs.SystemTime):
+            v.boot_offset_s = round(item.unix_s - self.config.epoch_unix_s - item.boot_s, 3)
+        elif isinstance(item, gcs.Position):
+            t = item.boot_s + v.boot_offset_s
+            v.position.add(t, (item.east_m, item.north_m, item.up_m, item.vel_east_m_s,
+                               item.vel_north_m_s))
+            v.last_t_s = max(v.last_t_s, t)
+        elif isinstance(item, gcs.Attitude):
+            t = item.boot_s + v.boot_offset_s
+            v.attitude.add(t, (item.heading_rad, item.yaw_rate_rad_s))
+            v.last_t_s = max(v.last_t_s, t)
+        elif isinstance(item, gcs.Battery):
+            # BATTERY_STATUS carries no time: it goes out in the same tick as the positions.
+            if item.voltage_v is not None:
+                spec = self.scenario.uavs[i]
+                v.energy.add(v.last_t_s, (gcs.energy_from_voltage_j(
+                    item.voltage_v, self.config.nominal_voltage_v, spec.battery_capacity_j),))
+            if item.consumed_j is not None:
+                v.consumed_j = item.consumed_j
+            if item.empty and v.position.t and v.position.v[-1][2] > 0.0:
+                v.empty_reports += 1
+        elif isinstance(item, gcs.NamedValue):
+            t = item.boot_s + v.boot_offset_s
+            if item.name == NAMED_SOLAR:
+                v.solar.add(t, (item.value,))
+            elif item.name == NAMED_SUNLIT:
+                v.sunlit.add(t, (item.value,))
+            elif item.name == NAMED_BLDG:
+                v.building_hits = max(v.building_hits, int(item.value))
+        elif isinstance(item, gcs.Heartbeat):
+            v.mode, v.armed = item.custom_mode, item.armed
+        elif isinstance(item, gcs.StatusText):
+            uav_id = self.scenario.uavs[i].id
+            with self._lock:
+                self._events.append(_Pending(v.last_t_s, EventRecord(
+                    max(0.0, v.last_t_s), uav_id, "autopilot", None, item.text)))
+
+    # ------------------------------------------------------------ zenoh side
+
+    def on_target_state(self, state: TargetState) -> None:
+        j = self.target_index.get(state.target_id)
+        if j is None:
+            return
+        path = np.array([(p.t_s, p.east_m, p.north_m) for p in state.trajectory], dtype=float)
+        if len(path) == 0 or path[0, 0] > state.t_s:
+            path = np.vstack([[state.t_s, state.east_m, state.north_m], path])
+        with self._lock:
+            self.bus_messages += 1
+            self._target_wall_s = time.monotonic()
+            series = self._target_series[j]
+            if not series or state.t_s > series[-1][0]:
+                series.append((state.t_s, path))
+
+    def on_claim(self, claim: Claim) -> None:
+        if claim.uav_id not in self.uav_index:
+            return
+        with self._lock:
+            self.bus_messages += 1
+            before = self._claims.get(claim.uav_id)
+            if claim.target_id == before:
+                return
+            self._claims[claim.uav_id] = claim.target_id
+            if claim.target_id is None:
+                e = EventRecord(claim.t_s, claim.uav_id, "released", before, "zenoh claim released")
+            else:
+                when = ("" if claim.intercept_t_s is None
+                        else f"expects intercept at t={claim.intercept_t_s:.1f} s ")
+                e = EventRecord(claim.t_s, claim.uav_id, "chose", claim.target_id,
+                                f"{when}(zenoh claim)")
+            self._events.append(_Pending(claim.t_s, e))
+
+    def on_visit(self, visit: VisitEvent) -> None:
+        j = self.target_index.get(visit.target_id)
+        if j is None:
+            return
+        with self._lock:
+            self.bus_messages += 1
+            self._reported[j].append(Visit(visit.start_s, visit.end_s))
+            self.link_visits += 1
+
+    def on_uav_state(self, state: UavState) -> None:
+        with self._lock:
+            self.bus_messages += 1
+            self._uav_states[state.uav_id] = state
+
+    def on_presence(self, uav_id: int, alive: bool) -> None:
+        with self._lock:
+            (self._alive.add if alive else self._alive.discard)(uav_id)
+
+    # ------------------------------------------------------------ rows
+
+    def ready_until(self, now_sim_s: float, wall_s: float) -> float:
+        """The latest grid time every source has reported past (silent sources aside)."""
+        horizon = math.inf
+        for v in self.vehicles:
+            silent = wall_s - v.last_wall_s > SILENT_WALL_S
+            # The battery and named values of a tick follow its position frames: the row of
+            # t_k waits for the next tick's position to be sure they are in.
+            h = now_sim_s - SILENT_WALL_S * self.config.speedup if silent else \
+                v.position.last_t - self.config.dt_s * 0.5
+            horizon = min(horizon, h)
+        with self._lock:
+            if wall_s - self._target_wall_s > SILENT_WALL_S:
+                return min(horizon, now_sim_s - SILENT_WALL_S * self.config.speedup)
+            for series in self._target_series:
+                if not series:
+                    return -math.inf
+                horizon = min(horizon, max(series[-1][1][-1, 0], series[-1][0]))
+        return horizon
+
+    def write_rows_until(self, t_limit_s: float) -> int:
+        """Write every grid row with t_k <= t_limit_s not written yet. Returns rows written."""
+        n = 0
+        dt = self.config.dt_s
+        while self.rows_written < self.n_rows and self.rows_written * dt <= t_limit_s + 1e-9:
+            self._write_row(self.rows_written)
+            self.rows_written += 1
+            n += 1
+        if n:
+            self._flush_events(self.rows_written * dt - dt)
+        return n
+
+    def _target_position(self, j: int, t_s: float) -> tuple[float, float]:
+        with self._lock:
+            series = self._target_series[j]
+            times = [s[0] for s in series]
+            k = bisect.bisect_right(times, t_s + 1e-6)
+            path = series[max(0, k - 1)][1] if series else None
+            if k > 1:
+                del series[:k - 2]   # older predictions will not be needed again
+        if path is None:
+            tr = self.scenario.targets[j].waypoints[0]
+            return tr.east_m, tr.north_m
+        return (float(np.interp(t_s, path[:, 0], path[:, 1])),
+                float(np.interp(t_s, path[:, 0], path[:, 2])))
+
+    def _write_row(self, k: int) -> None:
+        s = self.scenario
+        t = k * self.config.dt_s
+        for i, (spec, v) in enumerate(zip(s.uavs, self.vehicles)):
+            p = v.position.interpolated(t)
+            if p is None:
+                p = (spec.start.east_m, spec.start.north_m, 0.0, 0.0, 0.0)
+            a = v.attitude.held(t) or (spec.start.heading_rad, 0.0)
+            heading, omega = a
+            speed = p[3] * math.cos(heading) + p[4] * math.sin(heading)
+            energy = (v.energy.held(t) or (spec.start_energy_j,))[0]
+            solar = (v.solar.held(t) or (0.0,))[0]
+            sunlit = (v.sunlit.held(t) or (1.0,))[0] >= 0.5
+            self.hist[k, i] = (p[0], p[1], p[2], speed, omega, energy, solar, float(sunlit),
+                               heading)
+            if self.writer is not None:
+                self.writer.uav_sample(spec.id, UavSample(t, p[0], p[1], p[2], heading, speed,
+                                                          omega, energy, solar, sunlit))
+            if k and self._at_altitude(k - 1, i) and self._at_altitude(k, i) and \
+                    self.hist[k - 1, i, 7] > 0.5 and not sunlit:
+                self.shadow_entries[i] += 1
+        for j, spec in enumerate(s.targets):
+            x, y = self._target_position(j, t)
+            self.target_xy[k, j] = (x, y)
+            if self.writer is not None:
+                self.writer.target_sample(spec.id, TargetSample(t, x, y))
+        self._coverage(k, t)
+
+    def _at_altitude(self, k: int, i: int) -> bool:
+        return self.hist[k, i, 2] >= self.scenario.altitude_m - ALTITUDE_TOLERANCE_M
+
+    def _coverage(self, k: int, t: float) -> None:
+        s = self.scenario
+        n_u, n_t = len(s.uavs), len(s.targets)
+        cov = np.zeros((n_u, n_t), dtype=bool)
+        flying = np.array([self._at_altitude(k, i) for i in range(n_u)], dtype=bool)
+        if n_t and flying.any():
+            cov[flying] = coverage_matrix(self.world, self.hist[k, flying, :2],
+                                          self.target_xy[k], self.radius[flying])
+        self.coverage[k] = cov.any(axis=0)
+        for j in np.flatnonzero(self.coverage[k]):
+            self._last_visit[j] = t
+        self._record_visits(cov, t, t - self.config.dt_s)
+
+    def _record_visits(self, cov: np.ndarray, t: float, t_prev: float) -> None:
+        starting = cov & np.isnan(self._open_since)
+        ending = ~cov & ~np.isnan(self._open_since)
+        for i, j in zip(*np.nonzero(ending)):
+            if self.writer is not None:
+                self.writer.visit(VisitRecord(float(self._open_since[i, j]),
+                                              self.scenario.targets[j].id,
+                                              self.scenario.uavs[i].id, t_prev))
+            self._open_since[i, j] = np.nan
+        self._open_since[starting] = t
+
+    def _flush_events(self, t_limit_s: float) -> None:
+        with self._lock:
+            due = [p for p in self._events if p.t_s <= t_limit_s]
+            self._events = [p for p in self._events if p.t_s > t_limit_s]
+        if self.writer is not None:
+            for p in sorted(due, key=lambda p: (p.t_s, p.event.uav)):
+                self.writer.event(p.event)
+
+    def close_open_visits(self) -> None:
+        n_u, n_t = len(self.scenario.uavs), len(self.scenario.targets)
+        last_t = (self.rows_written - 1) * self.config.dt_s
+        self._record_visits(np.zeros((n_u, n_t), dtype=bool), last_t + self.config.dt_s, last_t)
+        self._flush_events(math.inf)
+
+    # ------------------------------------------------------------ figures
+
+    def merged_visits(self, rows: int | None = None) -> list[list[Visit]]:
+        rows = self.rows_written if rows is None else rows
+        t = np.arange(rows) * self.config.dt_s
+        gap = MERGE_GAP_FACTOR * self.config.dt_s
+        out = []
+        for j in range(len(self.scenario.targets)):
+            flags = self.coverage[:rows, j]
+            edges = np.diff(np.concatenate([[False], flags, [False]]).astype(np.int8))
+            starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+            out.append(merge_visits([Visit(float(t[a]), float(t[b]))
+                                     for a, b in zip(starts, ends)], gap))
+        return out
+
+    def status(self, now_sim_s: float) -> dict:
+        rows = self.rows_written
+        t = max(0.0, (rows - 1) * self.config.dt_s)
+        visits = self.merged_visits(rows)
+        revisit = max((revisit_time(v, t) for v in visits), default=0.0) if rows else 0.0
+        battery = []
+        for i, spec in enumerate(self.scenario.uavs):
+            e = self.hist[rows - 1, i, 5] if rows else spec.start_energy_j
+            battery.append(round(100.0 * e / spec.battery_capacity_j, 1))
+        return {"t_s": round(t, 2), "now_s": round(now_sim_s, 2),
+                "visits": sum(len(v) for v in visits), "max_revisit_s": round(revisit, 2),
+                "battery_pct": battery, "uavs": [u.id for u in self.scenario.uavs],
+                "alive": sorted(self._alive), "duration_s": self.scenario.duration_s}
+
+    def summaries(self) -> tuple[UavSummary, ...]:
+        s = self.scenario
+        rows = self.rows_written
+        hist = self.hist[:rows]
+        dt = self.config.dt_s
+        n_u = len(s.uavs)
+        pos = hist[:, :, :3]
+        inside = self.world.inside_building(pos.reshape(-1, 3)).reshape(rows, n_u) if rows else \
+            np.zeros((0, n_u), dtype=bool)
+        entries = np.diff(np.concatenate([np.zeros((1, n_u), dtype=bool), inside]).astype(
+            np.int8), axis=0) == 1
+        if n_u > 1 and rows:
+            xy = pos[:, :, :2]
+            sep = np.linalg.norm(xy[:, :, None, :] - xy[:, None, :, :], axis=-1)
+            sep[:, np.arange(n_u), np.arange(n_u)] = np.inf
+            # Separation matters in the air: two UAVs parked at a shared start are not a risk.
+            airborne = pos[:, :, 2] >= s.altitude_m - ALTITUDE_TOLERANCE_M
+            both = airborne[:, :, None] & airborne[:, None, :]
+            sep[~both] = np.inf
+            min_sep = sep.min(axis=(0, 2))
+        else:
+            min_sep = np.full(n_u, np.inf)
+        out = []
+        for i, (spec, v) in enumerate(zip(s.uavs, self.vehicles)):
+            applied = hist[1:, i]
+            energy = hist[:, i, 5] if rows else np.array([spec.start_energy_j])
+            power = np.array([spec.power.power_w(x) for x in applied[:, 3]]) if rows > 1 else \
+                np.zeros(0)
+            used = v.consumed_j if v.consumed_j is not None else float(power.sum() * dt)
+            out.append(UavSummary(
+                id=spec.id,
+                distance_m=float(np.abs(applied[:, 3]).sum() * dt),
+                energy_used_j=float(used),
+                energy_harvested_j=float(applied[:, 6].sum() * dt),
+                start_energy_j=float(energy[0]),
+                final_energy_j=float(energy[-1]),
+                min_energy_j=float(energy.min()),
+                shadow_time_s=float((applied[:, 7] < 0.5).sum() * dt),
+                collisions=max(int(entries[:, i].sum()), v.building_hits),
+                time_in_building_s=float(inside[1:, i].sum() * dt),
+                min_separation_m=float(min_sep[i]),
+                planner=PlannerStats()))
+        return tuple(out)
+
+    def report(self, wall_time_s: float, bus_rejections: int) -> dict:
+        s = self.scenario
+        rows = self.rows_written
+        visits = self.merged_visits()
+        T = s.duration_s
+        targets = tuple(TargetSummary(t.id, tuple(v), revisit_time(v, T),
+                                      max_gap_with_ends_s(v, T))
+                        for t, v in zip(s.targets, visits))
+        uavs = self.summaries()
+        result = MissionResult(s.name, s.seed, s.planner.policy, T, self.config.dt_s, uavs,
+                               targets, np.arange(rows) * self.config.dt_s,
+                               self.coverage[:rows])
+        report = report_dict(result, scenario_file=self.config.scenario_file)
+        # Plan counts and times live inside each onboard service; they do not cross the wire.
+        report["planner"] = {k: None for k in report["planner"]}
+        for u in report["uavs"]:
+            u["plans"] = u["plan_failures"] = None
+        with self._lock:
+            reported = [merge_visits(v) for v in self._reported]
+            link_visits, bus_messages = self.link_visits, self.bus_messages
+        shadow_rule = s.planner.shadow_rule
+        report["sitl"] = {
+            "rows": rows,
+            "complete": rows == self.n_rows,
+            "reported_max_revisit_s": max((revisit_time(v, T) for v in reported), default=0.0),
+            "reported_visits": [len(v) for v in reported],
+            "visit_reports": link_visits,
+            "bus_messages": bus_messages,
+            "bus_rejections": bus_rejections,
+            "shadow_rule": shadow_rule,
+            "shadow_entries": list(self.shadow_entries),
+            "empty_battery_reports": [v.empty_reports for v in self.vehicles],
+            "building_hits_reported": [v.building_hits for v in self.vehicles],
+            "safety": safety_violations(s, uavs, self.shadow_entries,
+                                        [v.empty_reports for v in self.vehicles]),
+            **self.config.extra_report,
+        }
+        report["wall_time_s"] = wall_time_s
+        return report
+
+
+def safety_violations(scenario: Scenario, uavs: Sequence[UavSummary],
+                      shadow_entries: Sequence[int], empty_reports: Sequence[int]) -> list[str]:
+    """One short sentence per broken rule (empty: none)."""
+    out = []
+    for spec, u, shadows, empties in zip(scenario.uavs, uavs, shadow_entries, empty_reports):
+        if u.collisions:
+            out.append(f"UAV {spec.id} entered a building {u.collisions} time(s)")
+        if u.min_energy_j <= 0.0 or empties:
+            out.append(f"UAV {spec.id} ran its battery empty")
+        if shadows and scenario.planner.shadow_rule == "no_margin":
+            out.append(f"UAV {spec.id} flew into shadow {shadows} time(s) under the "
+                       f"no-margin rule")
+    return out
+
+
+def main(config: RecorderConfig) -> int:
+    """Record until the mission's end (then write report and plots, exit 0) or until
+    SIGTERM/SIGINT (close the partial run directory, exit 0 as well: it was asked to)."""
+    scenario = config.scenario
+    clock = SimClock(config.epoch_unix_s, config.speedup)
+    world = World.from_scenario(scenario)
+    stop = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: stop.set()) for s in (signal.SIGTERM,
+                                                                     signal.SIGINT)}
+    notify = _Notify()
+    decoder = gcs.GcsDecoder()
+    began = time.perf_counter()
+    udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+        udp.bind((config.gcs_host, config.gcs_port))
+        udp.setblocking(False)
+        with RunWriter(config.out_dir, scenario_to_dict(scenario), [u.id for u in scenario.uavs],
+                       [t.id for t in scenario.targets]) as writer:
+            rec = FleetRecorder(config, writer, world)
+            handlers = Handlers(on_uav_state=rec.on_uav_state, on_claim=rec.on_claim,
+                                on_visit=rec.on_visit, on_target_state=rec.on_target_state,
+                                on_presence=rec.on_presence)
+            with FleetBus(config.bus, ObserverRole(), now_s=clock.now_s, handlers=handlers) as bus:
+                notify.send("READY=1\nSTATUS=" + json.dumps(rec.status(clock.now_s())))
+                finished = _loop(rec, udp, decoder, clock, stop, notify, writer)
+                if finished:
+                    end_wall = time.monotonic() + config.end_grace_wall_s
+                    while time.monotonic() < end_wall and not stop.is_set():
+                        _drain(udp, decoder, rec)
+                        time.sleep(0.02)
+                rejections = bus.rejection_counter.total
+            rec.close_open_visits()
+            writer.close()
+            if not finished:
+                notify.send("STOPPING=1\nSTATUS=" + json.dumps(
+                    {**rec.status(clock.now_s()), "interrupted": True}))
+                print(f"recorder: interrupted at t={rec.rows_written * config.dt_s:.1f} s; "
+                      f"partial run directory {config.out_dir}", flush=True)
+                return 0
+            report = rec.report(time.perf_counter() - began, rejections)
+            report["sitl"]["mavlink_frames"] = decoder.accepted
+            report["sitl"]["mavlink_rejected"] = decoder.rejected
+            plots = []
+            if config.plots:
+                from autonomy.plots import plot_run
+                plots = plot_run(config.out_dir, scenario, world, report)
+            report["plots"] = [str(p.relative_to(config.out_dir)) for p in plots]
+            writer.finish(report)
+            notify.send("STOPPING=1\nSTATUS=" + json.dumps({**rec.status(clock.now_s()),
+                                                            "finished": True}))
+            print(f"recorder: {rec.rows_written} rows, {decoder.accepted} MAVLink frames "
+                  f"({decoder.rejected} rejected), {rec.bus_messages} bus messages "
+                  f"({rejections} rejected); max revisit {report['max_revisit_s']:.1f} s",
+                  flush=True)
+            return 0
+    finally:
+        udp.close()
+        notify.close()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
+def _drain(udp: socket.socket, decoder: gcs.GcsDecoder, rec: FleetRecorder) -> int:
+    n = 0
+    wall = time.monotonic()
+    for _ in range(MAX_DATAGRAMS_PER_POLL):
+        try:
+            data, source = udp.recvfrom(65535)
+        except (BlockingIOError, InterruptedError):
+            break
+        n += 1
+        for item in decoder.decode(data, source):
+            rec.on_telemetry(item, wall)
+    return n
+
+
+def _loop(rec: FleetRecorder, udp: socket.socket, decoder: gcs.GcsDecoder, clock: SimClock,
+          stop: threading.Event, notify: _Notify, writer: RunWriter) -> bool:
+    """True when every row up to T is written; False when stopped early."""
+    next_status = 0.0
+    T = rec.scenario.duration_s
+    while not stop.is_set():
+        try:
+            select.select([udp], [], [], 0.02)
+        except InterruptedError:
+            pass
+        while _drain(udp, decoder, rec) == MAX_DATAGRAMS_PER_POLL:
+            pass
+        now = clock.now_s()
+        wall = time.monotonic()
+        rec.write_rows_until(min(T, rec.ready_until(now, wall)))
+        if wall >= next_status:
+            next_status = wall + STATUS_PERIOD_WALL_S
+            writer.flush()
+            notify.send("STATUS=" + json.dumps(rec.status(now)))
+        if rec.rows_written == rec.n_rows:
+            return True
+    return False
