@@ -48,7 +48,7 @@ _EDGES_PER_CELL = 8.0
 _MAX_CELLS = 1 << 20
 # Up to this many segments per call take the plain-Python path (one GEOS predicate per nearby
 # building), unless a segment's box spans more than _SMALL_MAX_CELLS grid cells.
-_SMALL_BATCH = 6
+_SMALL_BATCH = 10
 _SMALL_MAX_CELLS = 16
 # Large batches are cut into chunks of this many segments: the temporaries (a few per edge
 # row) then stay in the CPU caches and the allocator reuses them; measured 1.5-3x faster than
@@ -364,8 +364,9 @@ class PrismSet:
 
     def _one_blocked(self, px: float, py: float, pz: float,
                      qx: float, qy: float, qz: float) -> bool:
-        """One segment, in plain Python over the few nearby parents with GEOS's prepared
-        predicates: a batch of a handful would spend more on numpy's per-call overhead."""
+        """One segment, in plain Python over the few nearby pieces (the batched path's float
+        test edge by edge, GEOS for near contacts): a batch of a handful would spend more on
+        numpy's per-call overhead."""
         if not all(map(math.isfinite, (px, py, pz, qx, qy, qz))):
             return True
         c = self.cell_m
@@ -381,14 +382,17 @@ class PrismSet:
             out = np.zeros(1, dtype=bool)
             seg, piece = self._candidates(p[:, 0], p[:, 1], q[:, 0], q[:, 1])
             return bool(self._clip_and_test(out, seg, piece, p, q)[0])
-        parents = set()
+        pieces = set()
         for iy in range(iy0, iy1 + 1):
             row = iy * self.nx
             lo, hi = self.cell_start[row + ix0], self.cell_start[row + ix1 + 1]
-            parents.update(self.parent[self.cell_items[lo:hi]].tolist())
+            pieces.update(self.cell_items[lo:hi].tolist())
         dz = qz - pz
-        for k in sorted(parents):
-            h = self._heights[k]
+        tol = CONTACT_TOL_M
+        unsure: set[tuple[int, float, float]] = set()
+        for k in sorted(pieces):
+            parent = self._piece_parent[k]
+            h = self._heights[parent]
             if abs(dz) < 1e-12:
                 if not 0.0 <= pz < h:
                     continue
@@ -401,15 +405,53 @@ class PrismSet:
                     continue
             ax, ay = px + lo_s * (qx - px), py + lo_s * (qy - py)
             bx, by = px + hi_s * (qx - px), py + hi_s * (qy - py)
-            b = self._parent_bounds[k]
-            if max(ax, bx) < b[0] or min(ax, bx) > b[2] or max(ay, by) < b[1] \
-                    or min(ay, by) > b[3]:
+            x_lo, x_hi, y_lo, y_hi = min(ax, bx), max(ax, bx), min(ay, by), max(ay, by)
+            b = self._piece_bounds[k]
+            if x_hi < b[0] - tol or x_lo > b[2] + tol or y_hi < b[1] - tol or y_lo > b[3] + tol:
                 continue
-            poly = self.polygons[k]
+            # The same float test as the batched path, edge by edge.
+            sdx, sdy = bx - ax, by - ay
+            length = math.hypot(sdx, sdy)
+            ux, uy = (sdx / length, sdy / length) if length >= tol else (1.0, 0.0)
+            near = False
+            for x0, y0, edx, edy, einv in self._piece_edges[k]:
+                rx, ry = x0 - ax, y0 - ay
+                d0 = ux * ry - uy * rx
+                d1 = d0 + (ux * edy - uy * edx)
+                da = (edy * rx - edx * ry) * einv
+                db = da + (edx * sdy - edy * sdx) * einv
+                if d0 * d1 < 0.0 and da * db < 0.0:
+                    return True
+                if min(abs(d0), abs(d1), abs(da), abs(db)) <= tol:
+                    near = True
+            if near:
+                unsure.add((parent, lo_s, hi_s))
+            elif b[0] <= x_lo and x_hi <= b[2] and b[1] <= y_lo and y_hi <= b[3] \
+                    and shapely.contains_xy(self.polygons[parent], 0.5 * (ax + bx),
+                                            0.5 * (ay + by)):
+                return True
+        for parent, lo_s, hi_s in unsure:
+            ax, ay = px + lo_s * (qx - px), py + lo_s * (qy - py)
+            bx, by = px + hi_s * (qx - px), py + hi_s * (qy - py)
+            poly = self.polygons[parent]
             geom = Point(ax, ay) if (ax == bx and ay == by) else LineString([(ax, ay), (bx, by)])
             if poly.intersects(geom) and not poly.touches(geom):
                 return True
         return False
+
+    @cached_property
+    def _piece_parent(self) -> list[int]:
+        return self.parent.tolist()
+
+    @cached_property
+    def _piece_bounds(self) -> list[list[float]]:
+        return self.box.tolist()
+
+    @cached_property
+    def _piece_edges(self) -> list[list[tuple[float, float, float, float, float]]]:
+        rows = self.edges.T.tolist()
+        starts = self.edge_start.tolist()
+        return [[tuple(r) for r in rows[starts[k]:starts[k + 1]]] for k in range(len(self.box))]
 
     @cached_property
     def _piece_heights(self) -> np.ndarray:
@@ -418,10 +460,6 @@ class PrismSet:
     @cached_property
     def _heights(self) -> list[float]:
         return self.heights_m.tolist()
-
-    @cached_property
-    def _parent_bounds(self) -> list[tuple[float, float, float, float]]:
-        return [p.bounds for p in self.polygons]
 
     def _blocked_pairs(self, out, seg, piece, keep, ax, ay, bx, by) -> np.ndarray:
         """Mark out[seg] for the (segment, piece) pairs whose 2D segment ab meets the piece's

@@ -143,8 +143,11 @@ class World:
         if len(air_xy) != len(ground_xy):
             raise ValueError(f"camera_los: {len(air_xy)} air points but {len(ground_xy)} "
                              f"ground points")
-        p = np.column_stack([air_xy, np.full(len(air_xy), float(self.altitude_m))])
-        q = np.column_stack([ground_xy, np.zeros(len(ground_xy))])
+        p = np.empty((len(air_xy), 3))
+        p[:, :2] = air_xy
+        p[:, 2] = self.altitude_m
+        q = np.zeros((len(ground_xy), 3))
+        q[:, :2] = ground_xy
         return ~self.prisms.segments_blocked(p, q)
 
     def in_area(self, xy: np.ndarray) -> np.ndarray:

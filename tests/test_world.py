@@ -13,6 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from shapely.geometry import Point, Polygon
 
+from autonomy import geometry
 from autonomy.scenario import Area, Building, GeoOrigin, SunSpec, SunState
 from autonomy.world import World
 
@@ -40,7 +41,8 @@ def los_both(w, a, b):
     """LoS of one segment by the one-at-a-time path and inside a large (vectorised) batch."""
     p, q = seg3(a, b)
     single = bool(w.los(p, q)[0])
-    batched = w.los(np.repeat(p, 20, axis=0), np.repeat(q, 20, axis=0))
+    k = geometry._SMALL_BATCH + 1
+    batched = w.los(np.repeat(p, k, axis=0), np.repeat(q, k, axis=0))
     assert (batched == single).all()
     return single
 
@@ -177,7 +179,9 @@ def test_varying_sun_moves_shadows_and_caches_per_period():
 
 
 # --- property tests against a brute-force sampler ---------------------------------------------
-SAMPLE_STEP_M = 0.02
+# Sound for any step below twice the margin: a sample 0.05 m deep is truly inside, and samples
+# all >= 0.05 m away put the whole segment >= 0.05 - step / 2 > 0 away.
+SAMPLE_STEP_M = 0.05
 CLEAR_MARGIN_M = 0.05     # nearer than this to a prism: too close to call by sampling
 
 
@@ -243,12 +247,13 @@ def check_against_brute(w, p, q, *fast_clear):
 def both_paths(fn, a, b):
     """The batched (vectorised) answer and the one-at-a-time (small-batch) answer."""
     n = len(a)
-    batched = fn(np.tile(a, (8, 1)), np.tile(b, (8, 1)))[:n]
+    k = geometry._SMALL_BATCH + 1          # enough copies for the vectorised path
+    batched = fn(np.tile(a, (k, 1)), np.tile(b, (k, 1)))[:n]
     single = np.array([fn(a[i:i + 1], b[i:i + 1])[0] for i in range(n)])
     return batched, single
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cities(), st.lists(st.tuples(coord, coord, coord, coord), min_size=1, max_size=6))
 def test_camera_los_matches_brute_force(buildings, pairs):
     w = world(buildings)
@@ -260,7 +265,7 @@ def test_camera_los_matches_brute_force(buildings, pairs):
                             batched[i], single[i])
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cities(), st.lists(st.tuples(coord, coord, st.floats(0, 130), coord, coord,
                                     st.floats(0, 130)), min_size=1, max_size=4))
 def test_los_3d_matches_brute_force(buildings, segs):
@@ -291,7 +296,7 @@ def check_2d(geom, a, b, *fast_free):
             assert free
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cities(), st.floats(0, 10), st.lists(st.tuples(coord, coord, coord, coord),
                                             min_size=1, max_size=6))
 def test_obstacle_free_matches_brute_force(buildings, safety_m, segs):
@@ -303,7 +308,7 @@ def test_obstacle_free_matches_brute_force(buildings, safety_m, segs):
         check_2d(w.obstacles, a[i], b[i], batched[i], single[i])
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(cities(), st.floats(0, 360), st.floats(15, 80),
        st.lists(st.tuples(coord, coord, coord, coord), min_size=1, max_size=6))
 def test_shadows_match_brute_force_sun_rays(buildings, az_deg, el_deg, segs):
@@ -318,7 +323,7 @@ def test_shadows_match_brute_force_sun_rays(buildings, az_deg, el_deg, segs):
     lit = w.sunlit(a)
     for i in range(len(a)):
         p = np.array([*a[i], Z])
-        q = p + 400.0 * np.array([e, n, u])
+        q = p + (130.0 - Z) / u * np.array([e, n, u])     # up to above the tallest roof
         deepest, nearest = brute_depth(w, p, q)
         if deepest >= CLEAR_MARGIN_M:
             assert not lit[i] and not w.sunlit_at(*p, 0.0)
@@ -331,7 +336,7 @@ def test_shadows_match_brute_force_sun_rays(buildings, az_deg, el_deg, segs):
 def test_inside_building_matches_shapely(buildings, pts):
     w = world(buildings)
     xyz = np.array(pts)
-    batched = w.inside_building(np.tile(xyz, (8, 1)))[:len(xyz)]
+    batched = w.inside_building(np.tile(xyz, (geometry._SMALL_BATCH + 1, 1)))[:len(xyz)]
     single = [w.inside_building(xyz[i])[0] for i in range(len(xyz))]
     for i, (x, y, z) in enumerate(pts):
         want = any(poly.covers(Point(x, y)) and 0 <= z <= b.height_m
