@@ -30,6 +30,9 @@ from autonomy.rrt import arc_coefficients
 
 _QUAD_SEGS = 4
 _ARC_CACHE_SIZE = 256
+_SUN_MEMO_SIZE = 100_000
+# Grids kept (oldest dropped first): enough for a 200 s horizon at a 60 s sun update period.
+_GRIDS_KEPT = 8
 # Extra growth so a cell centre within float rounding of the grown boundary is never free.
 _HAIR_M = 1e-6
 
@@ -70,6 +73,9 @@ class GridMotionCheck:
     def _sun(self, t_s: float):
         sun = self._sun_by_t.get(t_s)
         if sun is None:
+            if len(self._sun_by_t) >= _SUN_MEMO_SIZE:
+                # Plans start at ever later times on a long mission: keep the memo bounded.
+                self._sun_by_t.clear()
             sun = self.world.sun_state(t_s)
             self._sun_by_t[t_s] = sun
         return sun
@@ -79,6 +85,9 @@ class GridMotionCheck:
         grid = self._grids.get(sun)
         if grid is None:
             grid = self._build(float(t_s), sun)
+            # A moving sun makes a new grid every update period; a plan's horizon spans a few.
+            while len(self._grids) >= _GRIDS_KEPT:
+                self._grids.pop(next(iter(self._grids)))
             self._grids[sun] = grid
         return grid
 

@@ -62,6 +62,8 @@ CONNECT_CHUNK = 8
 CONNECT_CLOSE_STEPS = 3
 # Node budget of a tree shared by n targets, in units of max_nodes.
 NODE_BUDGET_SHARE = lambda n: 1.0
+# Entries of a motion check's time -> sun memo before it is cleared.
+_SUN_MEMO_SIZE = 100_000
 # Probe length for the start check: a point is valid when a zero-length move from it is.
 _PROBE_M = 1e-6
 
@@ -135,6 +137,9 @@ class WorldMotionCheck:
     def _sun(self, t_s: float):
         sun = self._sun_by_t.get(t_s)
         if sun is None:
+            if len(self._sun_by_t) >= _SUN_MEMO_SIZE:
+                # Plans start at ever later times on a long mission: keep the memo bounded.
+                self._sun_by_t.clear()
             sun = self.world.sun_state(t_s)
             self._sun_by_t[t_s] = sun
         return sun

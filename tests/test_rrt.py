@@ -336,3 +336,27 @@ def test_scanline_raster_equals_point_in_polygon():
         ref = shapely.intersects_xy(geom, gx, gy)
         got = rasterize(geom, -5.0, 3.0, cell, nx, ny)
         assert got.shape == ref.shape and (got == ref).all()
+
+
+@pytest.mark.parametrize("use_grid", [False, True])
+def test_moving_sun_plans_respect_the_shadow_of_each_moment(use_grid):
+    # Low evening sun moving fast (30 s updates): long shadows that sweep across the streets.
+    rng = np.random.default_rng(8)
+    sc = street_city(rng, size_m=600.0, blocks=5, n_targets=3)
+    sc = replace(sc, origin=GeoOrigin(40.74, -73.99),
+                 sun=SunSpec(start_utc_iso="2026-06-21T22:30:00Z", varying=True,
+                             update_period_s=30.0))
+    world = World.from_scenario(sc)
+    assert world.sun_state(0.0) != world.sun_state(150.0)
+    check = GridMotionCheck(world) if use_grid else None
+    found = 0
+    for j, spec in enumerate(sc.targets):
+        target = Trajectory.from_spec(spec)
+        start = valid_start(world, rng, 10.0, check)
+        plan = plan_intercept(start, target, world, model_for(), R, SETTINGS,
+                              np.random.default_rng(j), is_valid=check)
+        if plan.found:
+            found += 1
+            assert_reaches(plan, resimulate(plan, world, model_for(), start, target), world,
+                           target)
+    assert found >= 2
