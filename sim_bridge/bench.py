@@ -40,7 +40,7 @@ def _sink() -> socket.socket:
 
 
 def _free_running(scenario: Scenario, seconds_sim: float) -> tuple[float, float, float]:
-    """(ticks/s, frames/s, sim s per wall s) of the tick pipeline with default telemetry,
+    """(ticks, frames, sim s) per CPU second of the tick pipeline with default telemetry,
     flying: GUIDED, armed, in the air with a turning body-velocity target refreshed each tick."""
     sink = _sink()
     config = EmulatorConfig(uav_id=scenario.uavs[0].id, sysid=1, scenario=scenario,
@@ -65,13 +65,15 @@ def _free_running(scenario: Scenario, seconds_sim: float) -> tuple[float, float,
     hb = mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
     n = int(round(seconds_sim / config.dt_s))
     frames0 = sum(e.frames_sent for e in emu.encoders)
-    began = time.perf_counter()
+    # CPU time of this (single-threaded) process: the figure does not depend on what else the
+    # shared machine is running.
+    began = time.process_time()
     for i in range(n):
         send(setpoint)
         if i % 10 == 0:
             send(hb)
         emu.tick()
-    wall = time.perf_counter() - began
+    wall = time.process_time() - began
     frames = sum(e.frames_sent for e in emu.encoders) - frames0
     emu.close()
     sink.close()
@@ -84,10 +86,10 @@ def _decode_rate(scenario: Scenario, n: int) -> float:
         0, 1, 1, mavlink.MAV_FRAME_BODY_NED, MASK_VEL_YAW_RATE, 0, 0, 0, 8.0, 0, 0, 0, 0, 0, 0,
         0.1).pack(gcs)
     dec = Decoder(GeoFrame(scenario.origin), 1)
-    began = time.perf_counter()
+    began = time.process_time()
     for _ in range(n):
         dec.decode(frame)
-    return n / (time.perf_counter() - began)
+    return n / (time.process_time() - began)
 
 
 def _process_run(scenario_path: Path, speedup: float, wall_s: float) -> dict[str, float]:
@@ -180,11 +182,11 @@ def run(quick: bool) -> list[str]:
     best = max((_free_running(scenario, sim_s) for _ in range(1 if quick else 3)),
                key=lambda r: r[0])
     ticks_s, frames_s, speed = best
-    lines.append(f"  free-running tick pipeline (+ setpoint decode, telemetry to UDP): "
-                 f"{ticks_s:,.0f} ticks/s, {frames_s:,.0f} frames/s out "
-                 f"-> max speed-up {speed:,.0f}x per vehicle")
+    lines.append(f"  free-running tick pipeline (+ setpoint decode, telemetry to UDP), per CPU s: "
+                 f"{ticks_s:,.0f} ticks, {frames_s:,.0f} frames out "
+                 f"-> max speed-up {speed:,.0f}x per vehicle on a free core")
     lines.append(f"  inbound decode (SET_POSITION_TARGET_LOCAL_NED): "
-                 f"{_decode_rate(scenario, 5000 if quick else 50000):,.0f} frames/s")
+                 f"{_decode_rate(scenario, 5000 if quick else 50000):,.0f} frames per CPU s")
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "reference.yaml"
         path.write_text(yaml.safe_dump(scenario_to_dict(scenario), sort_keys=False))

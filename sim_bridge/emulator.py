@@ -325,10 +325,11 @@ class Emulator:
                 if link_index == 0 and self.tlog is not None:
                     self.tlog.write(snap.unix_time_s, frame)
 
-    def poll(self) -> None:
-        for i, (link, dec) in enumerate(zip(self.links, self.decoders)):
-            for data in link.read():
-                self.receive(i, data)
+    def poll(self, only: list[Link] | None = None) -> None:
+        for i, link in enumerate(self.links):
+            if only is None or link in only:
+                for data in link.read():
+                    self.receive(i, data)
 
     def receive(self, link_index: int, data: bytes) -> None:
         dec = self.decoders[link_index]
@@ -352,9 +353,11 @@ class Emulator:
             clock.sleep_until(0.0, max_wall_s=0.2)
         self.boot(max(0.0, clock.now_s()))
         end_s = self.config.duration_s
+        ready: list[Link] | None = None          # None: look at every link
         while self.running:
             now = clock.now_s()
-            self.poll()
+            if ready is None or ready:
+                self.poll(ready)
             n = 0
             while self.running and self.state.t_s + dt <= now + 1e-9:
                 self.tick()
@@ -368,10 +371,11 @@ class Emulator:
             if not self.running:
                 break
             wait = clock.wall_at(self.state.t_s + dt) - clock.wall_s()
+            ready = None
             if wait > 0.0:
                 try:
                     fds = [link for link in self.links if not link.dead]
-                    select.select(fds, [], [], min(wait, MAX_SLEEP_WALL_S))
+                    ready = select.select(fds, [], [], min(wait, MAX_SLEEP_WALL_S))[0]
                 except (OSError, ValueError):
                     clock.sleep_s(min(wait, MAX_SLEEP_WALL_S))
 
