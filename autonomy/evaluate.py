@@ -45,6 +45,7 @@ class EvalRun:
     plan_times_s: tuple[float, ...]
     collisions: int
     min_battery_j: float
+    shadow_time_s: float = 0.0          # max over UAVs of the time spent in shadow
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,7 @@ class EvalSummary:
     failure_rate: float
     collisions: int
     min_battery_j: float
+    shadow_time_max_s: float
 
 
 def run_of(result: MissionResult, scenario_path: str) -> EvalRun:
@@ -71,7 +73,8 @@ def run_of(result: MissionResult, scenario_path: str) -> EvalRun:
     return EvalRun(result.scenario, scenario_path, result.policy, result.seed,
                    result.max_revisit_s, result.mean_revisit_s, result.max_gap_with_ends_s,
                    p.plans, p.failures, p.plan_times_s, result.collisions,
-                   min((u.min_energy_j for u in result.uavs), default=0.0))
+                   min((u.min_energy_j for u in result.uavs), default=0.0),
+                   max((u.shadow_time_s for u in result.uavs), default=0.0))
 
 
 def with_policy(scenario: Scenario, policy: str, seed: int) -> Scenario:
@@ -127,7 +130,8 @@ def summarise(runs: Sequence[EvalRun]) -> list[EvalSummary]:
             plan_time_p50_s=percentile(times, 50), plan_time_p95_s=percentile(times, 95),
             failure_rate=(sum(r.failures for r in rs) / plans) if plans else 0.0,
             collisions=sum(r.collisions for r in rs),
-            min_battery_j=min(r.min_battery_j for r in rs)))
+            min_battery_j=min(r.min_battery_j for r in rs),
+            shadow_time_max_s=max(r.shadow_time_s for r in rs)))
     return out
 
 

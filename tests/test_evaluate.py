@@ -18,7 +18,8 @@ def _runs(rng: np.random.Generator) -> list[EvalRun]:
                 times = tuple(rng.uniform(0.001, 0.2, rng.integers(0, 5)))
                 runs.append(EvalRun(name, path, policy, seed, float(rng.uniform(100, 400)),
                                     float(rng.uniform(50, 100)), float(rng.uniform(100, 500)),
-                                    len(times) + 2, 1, times, 0, float(rng.uniform(1e5, 3e5))))
+                                    len(times) + 2, 1, times, 0, float(rng.uniform(1e5, 3e5)),
+                                    float(rng.uniform(0, 20))))
     return runs
 
 
@@ -38,6 +39,7 @@ def test_summary_statistics_per_scenario_and_policy():
         assert s.plan_time_p95_s == pytest.approx(np.percentile(times, 95))
         assert s.failure_rate == pytest.approx(len(mine) / sum(r.plans for r in mine))
         assert s.min_battery_j == min(r.min_battery_j for r in mine)
+        assert s.shadow_time_max_s == max(r.shadow_time_s for r in mine)
 
 
 def test_table_and_json_carry_every_cell():
