@@ -9,7 +9,7 @@ The headline figure is camera LoS as the coverage test (Definition 1) asks it: a
 random point at z, a ground point random within the footprint radius R of it, many pairs per
 call, one process; rates are per CPU second of the process (best of 3). Also printed: LoS between random points anywhere in the area (long rays:
 an upper bound on the work per check), obstacle_free and segments_sunlit on RRT-sized edges,
-and the cost of one small call.
+the cost of one small call, and (full run only) the sparse city grown to 2,500 buildings.
 """
 
 from __future__ import annotations
@@ -135,12 +135,28 @@ def bench_city(name: str, world: World, n: int, repeats: int,
     return lines
 
 
+def bench_scaling(n: int, repeats: int, rng: np.random.Generator) -> list[str]:
+    """The same city 25x larger (2,500 buildings over 5 km x 5 km): per-check cost should not
+    grow with the number of buildings far away."""
+    began = time.process_time()
+    world = grid_city(5000.0, rng, blocks=50)
+    world.prisms
+    build_ms = (time.process_time() - began) * 1e3
+    air = _points(world, n, rng)
+    near = _around(air, FOOTPRINT_RADIUS_M, rng)
+    cam = _rate(lambda: world.camera_los(air, near), n, repeats)
+    return [f"los scaling: {len(world.buildings)} buildings over 5 km x 5 km (index built in "
+            f"{build_ms:.0f} ms): camera LoS, ground within R: {_m(cam)}"]
+
+
 def run(quick: bool) -> list[str]:
     n, repeats = (20_000, 1) if quick else (200_000, 3)
     rng = np.random.default_rng(20200)
     lines = []
     for name, side_m in (("sparse", 1000.0), ("dense", 400.0)):
         lines += bench_city(name, grid_city(side_m, rng), n, repeats, rng)
+    if not quick:
+        lines += bench_scaling(n, repeats, rng)
     path = find_broadway()
     if path is None:
         lines.append(f"los broadway: skipped, {BROADWAY_NAME} not found beside the repository")
