@@ -34,7 +34,7 @@ from sim_bridge.messages import Outbound, Severity, StatusTextOut
 from sim_bridge.params import ParamStore, param_defs
 from sim_bridge.urls import check_url
 from sim_bridge.telemetry import (
-    Home, MsgId, Snapshot, TelemetrySchedule, battery_report,
+    Home, MsgId, Snapshot, TelemetrySchedule, battery_report, battery_voltage_v,
 )
 
 DEFAULT_DT_S = 0.1                  # sim seconds; cli_vehicle repeats it (keep equal)
@@ -265,9 +265,10 @@ class Emulator:
         events += ap.after_step(prev, state, inside)
         if state.power_w > 0.0:
             drawn_j = state.power_w * self.config.dt_s
+            volts = battery_voltage_v(state.energy_j, ap.model().battery_capacity_j,
+                                      self.params["BATT_VOLT_NOM"])
             self.consumed_j += drawn_j
-            self.consumed_mah += drawn_j / self.snapshot().battery.voltage_v / 3.6
-            self._snapshot = None
+            self.consumed_mah += drawn_j / volts / 3.6          # 1 mAh = 3.6 C
         if events:
             self.broadcast(events)
         self._report_rejections()

@@ -72,11 +72,17 @@ class BatteryReport:
     time_remaining_s: float     # at the present net power; 0 when not discharging
 
 
+def battery_voltage_v(energy_j: float, capacity_j: float, nominal_voltage_v: float) -> float:
+    """Pack voltage: linear in the state of charge, nominal at 100 %."""
+    soc = 0.0 if capacity_j <= 0.0 else min(1.0, max(0.0, energy_j / capacity_j))
+    return nominal_voltage_v * (EMPTY_VOLTAGE_FRACTION + (1.0 - EMPTY_VOLTAGE_FRACTION) * soc)
+
+
 def battery_report(energy_j: float, capacity_j: float, power_out_w: float, solar_w: float,
                    consumed_j: float, consumed_mah: float, nominal_voltage_v: float,
                    low_pct: float) -> BatteryReport:
     soc = 0.0 if capacity_j <= 0.0 else min(1.0, max(0.0, energy_j / capacity_j))
-    voltage = nominal_voltage_v * (EMPTY_VOLTAGE_FRACTION + (1.0 - EMPTY_VOLTAGE_FRACTION) * soc)
+    voltage = battery_voltage_v(energy_j, capacity_j, nominal_voltage_v)
     net_w = power_out_w - solar_w
     pct = 100.0 * soc
     if energy_j <= 0.0:

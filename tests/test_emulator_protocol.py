@@ -455,6 +455,30 @@ def test_fuzzed_frames_over_udp_are_counted_and_harmless(city_file):
         gs.close()
 
 
+def test_vehicles_share_the_sim_clock(city_file):
+    """Two processes given the same epoch and speed-up agree on sim time and report it."""
+    epoch = time.time() + 2.0
+    stations = [GroundStation(), GroundStation()]
+    vehicles = [Vehicle(city_file, uav, gs, SPEEDUP, ("--epoch", f"{epoch:.6f}"))
+                for uav, gs in zip((IN_SUN, EMPTY), stations)]
+    try:
+        for gs in stations:
+            gs.wait_heartbeat()
+            assert time.time() >= epoch - 0.05          # nobody starts before the epoch
+        for gs in stations:
+            gs.drain()
+            m = gs.recv("SYSTEM_TIME")
+            now = time.time()
+            sim_s = (now - epoch) * SPEEDUP
+            assert m.time_unix_usec / 1e6 - epoch == pytest.approx(sim_s, abs=1.5)
+            assert m.time_boot_ms / 1000.0 == pytest.approx(sim_s, abs=1.5)   # booted at t = 0
+    finally:
+        for v in vehicles:
+            v.stop()
+        for gs in stations:
+            gs.close()
+
+
 def free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
