@@ -397,3 +397,20 @@ def test_large_batches_match_an_exact_oracle_in_a_city(side_m):
     want = exact_camera_oracle(w, air, ground)
     assert 0.1 < want.mean() < 0.9
     assert (got == want).all()
+
+
+def test_index_work_follows_nearby_buildings_not_city_size():
+    """The broad phase hands the narrow phase only the buildings near a segment: the same
+    short rays meet about as many candidates in a city 25x larger."""
+    from autonomy.bench.los import grid_city
+
+    rng = np.random.default_rng(11)
+    counts = []
+    for side_m, blocks in ((1000.0, 10), (5000.0, 50)):
+        w = grid_city(side_m, rng, blocks=blocks)
+        air = rng.uniform(0, side_m, (4000, 2))
+        ground = air + rng.uniform(-35, 35, (4000, 2))
+        seg, _ = w.prisms._grid_candidates(air[:, 0], air[:, 1], ground[:, 0], ground[:, 1])
+        counts.append(len(seg) / len(air))
+    assert counts[0] < 4.0
+    assert counts[1] < 1.5 * counts[0]
