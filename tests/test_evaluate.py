@@ -54,3 +54,10 @@ def test_table_and_json_carry_every_cell():
     data = json.loads(json.dumps(summary_json(summary, runs)))
     assert len(data["runs"]) == len(runs) and len(data["summary"]) == len(summary)
     assert data["summary"][0]["max_revisit_mean_s"] == pytest.approx(summary[0].max_revisit_mean_s)
+
+
+def test_command_line_policies_are_the_planners():
+    # The CLI modules keep their own copy so that `sunpatrol --help` does not import the planner.
+    from autonomy import choice, cli_evaluate, cli_simulate, evaluate
+
+    assert cli_evaluate.POLICIES == cli_simulate.POLICIES == evaluate.POLICIES == choice.POLICIES
