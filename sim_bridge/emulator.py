@@ -404,6 +404,10 @@ def main(config: EmulatorConfig, clock: SimClock | None = None) -> int:
         clock = SimClock(epoch, config.speedup)
     emulator = Emulator(config, clock)
     emulator.open()
+    links = ", ".join(link.url for link in emulator.links)
+    print(f"vehicle {config.sysid} (UAV {config.uav_id} of {config.scenario.name!r}) on {links}, "
+          f"speed-up {clock.speedup:g}x, epoch {clock.epoch_unix_s:.3f}", file=config.stats_file,
+          flush=True)
 
     def stop(_signum, _frame) -> None:
         emulator.running = False

@@ -89,6 +89,8 @@ def test_guided_arm_takeoff(flight):
 
 def test_velocity_setpoints_follow_the_unicycle_prediction(flight):
     gs, _, _, _ = flight
+    # A starved test thread must not look like a lost companion here (the next test checks it).
+    assert gs.set_param("GUID_TIMEOUT", 20.0).param_value == pytest.approx(20.0)
     omega = 0.2
     gs.streaming = lambda: gs.velocity_body(6.0, -omega)     # MAVLink yaw rate is clockwise
     gs.collect(0.3)                                          # let the target take over
@@ -103,6 +105,7 @@ def test_velocity_setpoints_follow_the_unicycle_prediction(flight):
 
 def test_guided_timeout_stops_and_holds(flight):
     gs, _, _, _ = flight
+    assert gs.set_param("GUID_TIMEOUT", 3.0).param_value == pytest.approx(3.0)
     gs.streaming = None
     gs.drain()
     last = gs.recv("LOCAL_POSITION_NED")
