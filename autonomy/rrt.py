@@ -262,6 +262,7 @@ class _Tree:
         self.parent = np.full(capacity, -1, dtype=np.int64)
         self.k = np.zeros(capacity, dtype=np.int64)
         self.connected = np.zeros((capacity, n_targets), dtype=bool)
+        self.limit = capacity        # vertices allowed now (<= capacity)
         self.x[0], self.y[0], self.th[0] = x0, y0, th0
         self.xy[0] = x0, y0
         self.sq[0] = x0 * x0 + y0 * y0
@@ -269,7 +270,7 @@ class _Tree:
 
     @property
     def full(self) -> bool:
-        return self.n >= len(self.x)
+        return self.n >= self.limit
 
     def add(self, x: float, y: float, th: float, v: float, w: float, parent: int) -> int:
         i = self.n
@@ -464,7 +465,7 @@ def plan_intercepts(start: VehicleState, targets: Sequence[Trajectory], world,
     goals: list[_Goal] = []
     for j, tr in enumerate(targets):
         if reached(world, tr, radius_m, t0, dt, p0[:, 0], p0[:, 1], np.array([0]))[0]:
-            results[j] = _found(tree, 0, t0, dt, tr, clock() - began)
+            results[j] = _found(tree, 0, t0, dt, tr, clock() - began, 1)
             continue
         # Steps at which the target is not provably out of reach: its goal samples.
         q_all = tr.positions(t0 + ks * dt)
@@ -477,6 +478,7 @@ def plan_intercepts(start: VehicleState, targets: Sequence[Trajectory], world,
         goal_xy = q_all[reachable]
         goals.append(_Goal(j, tr, goal_xy, sampling_box(world.area, x0, y0, goal_xy)))
 
+    settled: list[tuple[_Goal, int, int, float]] = []   # (goal, leaf, nodes, elapsed)
     while goals:
         if tree.full:
             for g in goals:
@@ -514,8 +516,11 @@ def plan_intercepts(start: VehicleState, targets: Sequence[Trajectory], world,
                 hits[g.index] = leaf
         if hits:
             for j, leaf in hits.items():
-                results[j] = _found(tree, leaf, t0, dt, targets[j], clock() - began)
+                goal = next(g for g in goals if g.index == j)
+                settled.append((goal, leaf, tree.n, clock() - began))
             goals = [g for g in goals if g.index not in hits]
+    for goal, leaf, nodes, elapsed_s in settled:
+        results[goal.index] = _found(tree, leaf, t0, dt, goal.trajectory, elapsed_s, nodes)
     return tuple(results)
 
 
@@ -589,7 +594,7 @@ def _connect(tree: _Tree, parent: int, goal: _Goal, controls: Controls, dt: floa
     table = list(zip(controls.a.tolist(), controls.b.tolist(), controls.dtheta.tolist()))
     r2 = radius_m * radius_m
     while budget > 0 and not tree.full:
-        n = min(CONNECT_CHUNK, budget, len(tree.x) - tree.n)
+        n = min(CONNECT_CHUNK, budget, tree.limit - tree.n)
         q = goal.trajectory.positions(t0 + (k + 1 + np.arange(n)) * dt).tolist()
         rx, ry, rth, rc = [], [], [], []
         for j in range(n):
@@ -668,7 +673,7 @@ def _reached_by(tree: _Tree, added: list[int], goals: Sequence[_Goal], t0: float
 
 
 def _found(tree: _Tree, leaf: int, t0: float, dt: float, target: Trajectory,
-           elapsed_s: float) -> InterceptPlan:
+           elapsed_s: float, nodes: int) -> InterceptPlan:
     branch = tree.branch(leaf)
     points = []
     for j, i in enumerate(branch):
@@ -680,5 +685,5 @@ def _found(tree: _Tree, leaf: int, t0: float, dt: float, target: Trajectory,
     length = sum(abs(p.speed_m_s) * dt for p in points)
     k_hit = int(tree.k[leaf])
     return InterceptPlan(PlanStatus.FOUND, target.target_id, tuple(points), length,
-                         t0 + k_hit * dt, tree.n, elapsed_s,
+                         t0 + k_hit * dt, nodes, elapsed_s,
                          f"intercept after {k_hit} steps", dt)
