@@ -191,6 +191,7 @@ class Launcher:
         self.recorder_ready = False
         self.out = config.out_dir
         self._notify: NotifyListener | None = None
+        self.timeline: dict[str, float] = {"launch": time.time()}
 
     # ------------------------------------------------------------ setup
 
@@ -396,9 +397,11 @@ class Launcher:
             if progress is not None and self.status:
                 progress.update(self.status)
             if recorder.returncode is not None:
+                self.timeline["recorder_done"] = time.time()
                 return 0
             now = self.sim_now_s()
             if now >= T and finish_deadline is None:
+                self.timeline["mission_end"] = time.time()
                 finish_deadline = time.monotonic() + FINISH_TIMEOUT_WALL_S
             if finish_deadline is not None and time.monotonic() > finish_deadline:
                 raise LaunchFailed(f"the recorder did not finish within "
@@ -412,6 +415,15 @@ class Launcher:
             self._notify = None
 
     # ------------------------------------------------------------ after the run
+
+    def wall_timeline(self) -> dict[str, float]:
+        """Wall seconds from launch: to sim time 0, to T, to the recorder's end, to all stopped."""
+        t0 = self.timeline["launch"]
+        out = {"epoch": round(self.epoch_unix_s - t0, 3)}
+        for key in ("mission_end", "recorder_done", "stopped"):
+            if key in self.timeline:
+                out[key] = round(self.timeline[key] - t0, 3)
+        return out
 
     def process_table(self) -> list[dict]:
         rows = []
@@ -494,6 +506,7 @@ def main(config: LaunchConfig) -> int:
             reason, code = "interrupted", EXIT_INTERRUPTED
         finally:
             launcher.stop_all()
+            launcher.timeline["stopped"] = time.time()
             if progress is not None:
                 progress.close()
         left = launcher.orphans()
@@ -513,6 +526,7 @@ def main(config: LaunchConfig) -> int:
         sitl["processes"] = processes
         sitl["speedup"] = config.speedup
         sitl["launcher_wall_s"] = wall_s
+        sitl["wall_timeline_s"] = launcher.wall_timeline()
         sitl["scenario_file"] = config.scenario_file
         if config.tlog:
             sitl["setpoint_gaps"] = setpoint_gaps(config.out_dir, config.scenario)

@@ -55,6 +55,8 @@ ALTITUDE_TOLERANCE_M = 5.0
 # A vehicle silent for this long (wall seconds) no longer holds back the rows: its last values
 # are held (a dead emulator must not freeze the recording).
 SILENT_WALL_S = 1.5
+# A vehicle's frames of its last tick (at T) all arrive within this of its last position.
+END_SETTLE_WALL_S = 0.1
 STATUS_PERIOD_WALL_S = 0.5
 DEFAULT_NOMINAL_VOLTAGE_V = 22.2    # the emulator's BATT_VOLT_NOM default (sim_bridge.params)
 MAX_DATAGRAMS_PER_POLL = 512
@@ -75,7 +77,7 @@ class RecorderConfig:
     nominal_voltage_v: float = DEFAULT_NOMINAL_VOLTAGE_V
     scenario_file: str | None = None
     plots: bool = True
-    end_grace_wall_s: float = 1.0          # after T: late visit reports still count
+    end_grace_wall_s: float = 0.5          # after T: late visit reports still count
     extra_report: dict = field(default_factory=dict)
 
 
@@ -142,7 +144,8 @@ class _Vehicle:
     def __init__(self) -> None:
         self.boot_offset_s = 0.0      # sim time = boot time + offset (from SYSTEM_TIME)
         self.position = _Series()     # (east, north, up, vel_east, vel_north)
-        self.attitude = _Series()     # (heading, yaw rate)
+        self.attitude = _Series()     # (cos heading, sin heading)
+        self.yaw_rate = _Series()
         self.energy = _Series()       # (energy_j,)
         self.solar = _Series()
         self.sunlit = _Series()
@@ -179,8 +182,8 @@ class FleetRecorder:
         self.target_index = {t.id: j for j, t in enumerate(s.targets)}
         self.uav_index = {u.id: i for i, u in enumerate(s.uavs)}
         self._lock = threading.Lock()
-        self._targets: list[tuple[float, np.ndarray] | None] = [None] * len(s.targets)
-        self._target_series: list[list[tuple[float, np.ndarray]]] = [[] for _ in s.targets]
+        # per target: (t_s, predicted path rows [t, east, north], velocity) in arrival order
+        self._target_series: list[list[tuple]] = [[] for _ in s.targets]
         self._claims: dict[int, int | None] = {}
         self._events: list[_Pending] = []
         self._reported: list[list[Visit]] = [[] for _ in s.targets]
@@ -215,7 +218,9 @@ class FleetRecorder:
             v.last_t_s = max(v.last_t_s, t)
         elif isinstance(item, gcs.Attitude):
             t = item.boot_s + v.boot_offset_s
-            v.attitude.add(t, (item.heading_rad, item.yaw_rate_rad_s))
+            # As a unit vector, so that interpolating between samples never wraps the long way.
+            v.attitude.add(t, (math.cos(item.heading_rad), math.sin(item.heading_rad)))
+            v.yaw_rate.add(t, (item.yaw_rate_rad_s,))
             v.last_t_s = max(v.last_t_s, t)
         elif isinstance(item, gcs.Battery):
             # BATTERY_STATUS carries no time: it goes out in the same tick as the positions.
@@ -257,7 +262,7 @@ class FleetRecorder:
             self._target_wall_s = time.monotonic()
             series = self._target_series[j]
             if not series or state.t_s > series[-1][0]:
-                series.append((state.t_s, path))
+                series.append((state.t_s, path, (state.vel_east_m_s, state.vel_north_m_s)))
 
     def on_claim(self, claim: Claim) -> None:
         if claim.uav_id not in self.uav_index:
@@ -302,6 +307,9 @@ class FleetRecorder:
         horizon = math.inf
         for v in self.vehicles:
             silent = wall_s - v.last_wall_s > SILENT_WALL_S
+            if v.position.last_t >= self.scenario.duration_s - 1e-6 and \
+                    wall_s - v.last_wall_s > END_SETTLE_WALL_S:
+                continue    # its last tick is in: the emulator has stopped at T
             # The battery and named values of a tick follow its position frames: the row of
             # t_k waits for the next tick's position to be sure they are in.
             h = now_sim_s - SILENT_WALL_S * self.config.speedup if silent else \
@@ -333,12 +341,17 @@ class FleetRecorder:
             series = self._target_series[j]
             times = [s[0] for s in series]
             k = bisect.bisect_right(times, t_s + 1e-6)
-            path = series[max(0, k - 1)][1] if series else None
+            entry = series[max(0, k - 1)] if series else None
             if k > 1:
                 del series[:k - 2]   # older predictions will not be needed again
-        if path is None:
+        if entry is None:
             tr = self.scenario.targets[j].waypoints[0]
             return tr.east_m, tr.north_m
+        _, path, (ve, vn) = entry
+        if t_s < path[0, 0]:
+            # Before the first state the emulator published (it starts a few ms into the run).
+            dt = t_s - path[0, 0]
+            return float(path[0, 1] + ve * dt), float(path[0, 2] + vn * dt)
         return (float(np.interp(t_s, path[:, 0], path[:, 1])),
                 float(np.interp(t_s, path[:, 0], path[:, 2])))
 
@@ -349,8 +362,11 @@ class FleetRecorder:
             p = v.position.interpolated(t)
             if p is None:
                 p = (spec.start.east_m, spec.start.north_m, 0.0, 0.0, 0.0)
-            a = v.attitude.held(t) or (spec.start.heading_rad, 0.0)
-            heading, omega = a
+            # Vehicles tick on their own boot grid, a few ms off ours: positions and heading
+            # are interpolated to t_k; the controls and the energy are held from the last tick.
+            a = v.attitude.interpolated(t)
+            heading = math.atan2(a[1], a[0]) if a is not None else spec.start.heading_rad
+            omega = (v.yaw_rate.held(t) or (0.0,))[0]
             speed = p[3] * math.cos(heading) + p[4] * math.sin(heading)
             energy = (v.energy.held(t) or (spec.start_energy_j,))[0]
             solar = (v.solar.held(t) or (0.0,))[0]
