@@ -47,12 +47,14 @@ class _Grid:
 
     def lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         nx, ny = self.free.shape
-        # Anything outside D (or not finite) lands on the False border.
-        fi = np.nan_to_num((x - self.east0_m) / self.cell_m + 1.0, nan=-1.0)
-        fj = np.nan_to_num((y - self.north0_m) / self.cell_m + 1.0, nan=-1.0)
-        i = np.clip(fi, 0.0, nx - 1).astype(np.intp)
-        j = np.clip(fj, 0.0, ny - 1).astype(np.intp)
-        return self.free[i, j]
+        # Anything outside D lands on the False border; fmax/fmin send NaN there too.
+        i = np.fmin(np.fmax((x - self.east0_m) / self.cell_m + 1.0, 0.0), nx - 1)
+        j = np.fmin(np.fmax((y - self.north0_m) / self.cell_m + 1.0, 0.0), ny - 1)
+        return self.free_flat[i.astype(np.intp) * ny + j.astype(np.intp)]
+
+    @property
+    def free_flat(self) -> np.ndarray:
+        return self.free.reshape(-1)
 
 
 class GridMotionCheck:
@@ -143,7 +145,20 @@ class GridMotionCheck:
         pairs, inverse = np.unique(v + 1j * w, return_inverse=True)
         n = int(np.ceil(float(np.abs(pairs.real).max()) * dt_s / self.spacing_m)) + 1
         a_tab, b_tab = self._arcs(tuple(pairs.tolist()), float(dt_s), max(2, n))
-        a, b = a_tab[inverse.reshape(-1)], b_tab[inverse.reshape(-1)]
+        return self.arcs_valid(x, y, th, a_tab[inverse.reshape(-1)], b_tab[inverse.reshape(-1)],
+                               t_s)
+
+    def samples_per_arc(self, length_m: float) -> int:
+        """Samples an arc of this length needs (ends included) so that no point of it is
+        farther than spacing / 2 from a sample."""
+        return max(2, int(math.ceil(length_m / self.spacing_m)) + 1)
+
+    def arcs_valid(self, x: np.ndarray, y: np.ndarray, th: np.ndarray, a: np.ndarray,
+                   b: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        """Arcs given by their sample offsets in each start's own frame (`arc_coefficients`
+        at evenly spaced times, (M, n) each, spaced <= spacing_m along the arc): all samples
+        in free cells."""
+        x = np.asarray(x, dtype=float)
         th = np.asarray(th, dtype=float)
         c, s_ = np.cos(th)[:, None], np.sin(th)[:, None]
         px = x[:, None] + a * c + b * s_

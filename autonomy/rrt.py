@@ -35,7 +35,7 @@ from __future__ import annotations
 import enum
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Protocol, Sequence
 
 import numpy as np
@@ -297,7 +297,8 @@ class _Goal:
 
     index: int
     trajectory: Trajectory
-    goal_xy: np.ndarray       # (G, 2) positions q(t0 + k delta) not provably out of reach
+    q_k: np.ndarray           # (K + 1, 2) predicted positions q(t0 + k delta), k = 0..K
+    goal_xy: np.ndarray       # (G, 2) those not provably out of reach
     box: tuple[float, float, float, float]
 
 
@@ -357,13 +358,24 @@ class Controls:
     a: np.ndarray
     b: np.ndarray
     dtheta: np.ndarray
+    dt_s: float = 1.0
+    _samples: dict = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def build(cls, speed_m_s: float, max_yaw_rate_rad_s: float, dt_s: float) -> "Controls":
         v = np.repeat([speed_m_s, -speed_m_s], len(TURN_FRACTIONS))
         w = np.tile(np.array(TURN_FRACTIONS) * max_yaw_rate_rad_s, 2)
         a, b = arc_coefficients(v, w, dt_s)
-        return cls(v, w, a, b, w * dt_s)
+        return cls(v, w, a, b, w * dt_s, dt_s)
+
+    def samples(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(C, n) arc offsets of each control at n evenly spaced times over one step."""
+        hit = self._samples.get(n)
+        if hit is None:
+            u = np.linspace(0.0, self.dt_s, n)[None, :]
+            hit = arc_coefficients(self.speed_m_s[:, None], self.yaw_rate_rad_s[:, None], u)
+            self._samples[n] = hit
+        return hit
 
 
 def steer(x: np.ndarray, y: np.ndarray, th: np.ndarray, toward: np.ndarray,
@@ -380,9 +392,16 @@ def steer(x: np.ndarray, y: np.ndarray, th: np.ndarray, toward: np.ndarray,
 
 
 def is_valid(check: MotionCheck, x: np.ndarray, y: np.ndarray, th: np.ndarray, v: np.ndarray,
-             w: np.ndarray, t_s: np.ndarray, dt_s: float) -> np.ndarray:
+             w: np.ndarray, t_s: np.ndarray, dt_s: float, *, controls: Controls | None = None,
+             control_index: np.ndarray | None = None) -> np.ndarray:
     """For M motions starting at times t_s: does the whole arc stay valid? A check that has
-    `motions_valid(x, y, th, v, w, t_s, dt_s)` answers for whole arcs itself (the grid does)."""
+    `motions_valid(x, y, th, v, w, t_s, dt_s)` answers for whole arcs itself (the grid does);
+    one with `arcs_valid` takes the planner's precomputed arc samples of each control."""
+    arcs = getattr(check, "arcs_valid", None)
+    if arcs is not None and controls is not None and control_index is not None:
+        n = check.samples_per_arc(float(np.abs(controls.speed_m_s).max()) * dt_s)
+        a_tab, b_tab = controls.samples(n)
+        return arcs(x, y, th, a_tab[control_index], b_tab[control_index], t_s)
     fast = getattr(check, "motions_valid", None)
     if fast is not None:
         return fast(x, y, th, v, w, t_s, dt_s)
@@ -476,7 +495,7 @@ def plan_intercepts(start: VehicleState, targets: Sequence[Trajectory], world,
                  "horizon", 1)
             continue
         goal_xy = q_all[reachable]
-        goals.append(_Goal(j, tr, goal_xy, sampling_box(world.area, x0, y0, goal_xy)))
+        goals.append(_Goal(j, tr, q_all, goal_xy, sampling_box(world.area, x0, y0, goal_xy)))
 
     settled: list[tuple[_Goal, int, int, float]] = []   # (goal, leaf, nodes, elapsed)
     while goals:
@@ -556,7 +575,7 @@ def _extend(tree: _Tree, parents: np.ndarray, points: np.ndarray, controls: Cont
         ci = cat(cs)[idx]
         ok[idx] = is_valid(check, cat(xs)[idx], cat(ys)[idx], cat(ths)[idx],
                            controls.speed_m_s[ci], controls.yaw_rate_rad_s[ci],
-                           t0 + cat(ks)[idx] * dt, dt)
+                           t0 + cat(ks)[idx] * dt, dt, controls=controls, control_index=ci)
     ok = ok.reshape(m, n)
     # Only a prefix of valid motions joins the tree.
     prefix = np.cumprod(ok, axis=1).sum(axis=1)
@@ -595,7 +614,7 @@ def _connect(tree: _Tree, parent: int, goal: _Goal, controls: Controls, dt: floa
     r2 = radius_m * radius_m
     while budget > 0 and not tree.full:
         n = min(CONNECT_CHUNK, budget, tree.limit - tree.n)
-        q = goal.trajectory.positions(t0 + (k + 1 + np.arange(n)) * dt).tolist()
+        q = goal.q_k[k + 1:k + 1 + n].tolist()
         rx, ry, rth, rc = [], [], [], []
         for j in range(n):
             c, s_ = math.cos(th), math.sin(th)
@@ -619,7 +638,7 @@ def _connect(tree: _Tree, parent: int, goal: _Goal, controls: Controls, dt: floa
         ci = np.array(rc)
         ok = is_valid(check, np.array(rx), np.array(ry), np.array(rth),
                       controls.speed_m_s[ci], controls.yaw_rate_rad_s[ci],
-                      t0 + (k + np.arange(m)) * dt, dt)
+                      t0 + (k + np.arange(m)) * dt, dt, controls=controls, control_index=ci)
         bad = np.flatnonzero(~ok)
         keep = m if bad.size == 0 else int(bad[0])
         added = []
@@ -649,11 +668,11 @@ def _reached_by(tree: _Tree, added: list[int], goals: Sequence[_Goal], t0: float
     if not added or not goals:
         return {}
     idx = np.array(added)
-    t = t0 + tree.k[idx] * dt
+    k = tree.k[idx]
     xs, ys = tree.x[idx], tree.y[idx]
     pair_v, pair_g, pair_q = [], [], []
     for gi, g in enumerate(goals):
-        q = g.trajectory.positions(t)
+        q = g.q_k[k]
         close = np.flatnonzero(np.hypot(xs - q[:, 0], ys - q[:, 1]) <= radius_m)
         if close.size:
             pair_v.append(close)
