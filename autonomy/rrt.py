@@ -316,9 +316,10 @@ def sample(rng: np.random.Generator, box: tuple[float, float, float, float],
     goal = np.flatnonzero(u < goal_bias)
     if goal.size:
         which[goal] = rng.integers(0, len(goals), goal.size)
-        for i in goal:
+        pick = rng.random(goal.size)
+        for i, r in zip(goal.tolist(), pick.tolist()):
             g = goals[which[i]].goal_xy
-            pts[i] = g[rng.integers(0, len(g))]
+            pts[i] = g[min(int(r * len(g)), len(g) - 1)]
     return pts, which
 
 
@@ -554,41 +555,44 @@ def _extend(tree: _Tree, parents: np.ndarray, points: np.ndarray, controls: Cont
     x, y, th = tree.x[parents], tree.y[parents], tree.th[parents]
     k = tree.k[parents]
     reach2 = (np.abs(controls.speed_m_s).max() * dt) ** 2
+    # Per (sample, step): the motion's start state, control, timestamp, and whether it is live.
+    xs = np.empty((m, EXTEND_STEPS))
+    ys, ths = np.empty_like(xs), np.empty_like(xs)
+    cs = np.zeros((m, EXTEND_STEPS), dtype=np.int64)
+    ks = np.zeros((m, EXTEND_STEPS), dtype=np.int64)
+    lives = np.zeros((m, EXTEND_STEPS), dtype=bool)
     live = np.ones(m, dtype=bool)
-    xs, ys, ths, cs, ks, lives = [], [], [], [], [], []
-    for _ in range(EXTEND_STEPS):
+    n = 0
+    for step_i in range(EXTEND_STEPS):
         best, nx, ny, nth = steer(x, y, th, points, controls)
-        live = live & (k < max_k)
-        xs.append(x), ys.append(y), ths.append(th), cs.append(best), ks.append(k)
-        lives.append(live)
+        live &= k < max_k
+        xs[:, step_i], ys[:, step_i], ths[:, step_i] = x, y, th
+        cs[:, step_i], ks[:, step_i], lives[:, step_i] = best, k, live
+        n = step_i + 1
         x, y, th = nx, ny, nth
         k = k + 1
-        live = live & ((points[:, 0] - x) ** 2 + (points[:, 1] - y) ** 2 > reach2)
+        live &= (points[:, 0] - x) ** 2 + (points[:, 1] - y) ** 2 > reach2
         if not live.any():
             break
-    n = len(xs)
-    cat = lambda arrs: np.stack(arrs, axis=1).reshape(-1)   # (m, n) row-major: per sample
-    live_all = cat(lives)
-    ok = np.zeros(m * n, dtype=bool)
-    idx = np.flatnonzero(live_all)
-    if idx.size:
-        ci = cat(cs)[idx]
-        ok[idx] = is_valid(check, cat(xs)[idx], cat(ys)[idx], cat(ths)[idx],
+    sl = (slice(None), slice(0, n))
+    ok = np.zeros((m, n), dtype=bool)
+    idx = np.nonzero(lives[sl])
+    if idx[0].size:
+        ci = cs[sl][idx]
+        ok[idx] = is_valid(check, xs[sl][idx], ys[sl][idx], ths[sl][idx],
                            controls.speed_m_s[ci], controls.yaw_rate_rad_s[ci],
-                           t0 + cat(ks)[idx] * dt, dt, controls=controls, control_index=ci)
-    ok = ok.reshape(m, n)
+                           t0 + ks[sl][idx] * dt, dt, controls=controls, control_index=ci)
     # Only a prefix of valid motions joins the tree.
     prefix = np.cumprod(ok, axis=1).sum(axis=1)
-    c_all = np.stack(cs, axis=1)
+    speeds, rates = controls.speed_m_s.tolist(), controls.yaw_rate_rad_s.tolist()
     added = []
-    for i in np.flatnonzero(prefix):
+    for i in np.flatnonzero(prefix).tolist():
         prev = int(parents[i])
         px, py, pth = float(tree.x[prev]), float(tree.y[prev]), float(tree.th[prev])
-        for j in range(int(prefix[i])):
+        for c in cs[i, :int(prefix[i])].tolist():
             if tree.full:
                 break
-            c = int(c_all[i, j])
-            vv, ww = float(controls.speed_m_s[c]), float(controls.yaw_rate_rad_s[c])
+            vv, ww = speeds[c], rates[c]
             # The vertex itself comes from the physics' own integrator.
             px, py, pth = move(px, py, pth, vv, ww, dt)
             pth = wrap_angle(pth)
