@@ -101,9 +101,11 @@ class Autopilot:
     """Mutable but deterministic: the same inputs at the same sim times give the same outputs."""
 
     def __init__(self, sysid: int, params: ParamStore, schedule: TelemetrySchedule,
-                 home: Home, start: Pose, base_model: VehicleModel, dt_s: float = 0.1):
+                 home: Home, start: Pose, base_model: VehicleModel, dt_s: float = 0.1,
+                 speedup: float = 1.0):
         self.sysid = sysid
         self.dt_s = dt_s                # the physics tick the commands are held for
+        self.speedup = speedup          # sim seconds per wall second (a config value)
         self.params = params
         self.schedule = schedule
         self.home = home
@@ -150,6 +152,13 @@ class Autopilot:
         if self.battery_failsafe or self.gcs_failsafe or self.in_building:
             return SystemStatus.CRITICAL
         return SystemStatus.ACTIVE if self.armed else SystemStatus.STANDBY
+
+    def gcs_timeout_s(self) -> float:
+        """Heartbeat silence (sim s) that trips the GCS failsafe: FS_GCS_TIMEOUT, but never less
+        than FS_GCS_WALL_S of wall time, because ground stations send HEARTBEAT at 1 Hz of
+        *wall* time, which at speed-up K arrives only every K sim seconds."""
+        p = self.params
+        return max(p["FS_GCS_TIMEOUT"], p["FS_GCS_WALL_S"] * self.speedup)
 
     # --- inbound ------------------------------------------------------------------------------
     def handle(self, msg: Inbound, state: VehicleState, in_building: bool) -> list[Outbound]:
@@ -492,7 +501,7 @@ class Autopilot:
         if (self.armed and airborne and not self.gcs_failsafe
                 and gcs_action != GcsFailsafeAction.DISABLED
                 and self.last_heartbeat_s is not None
-                and state.t_s - self.last_heartbeat_s > p["FS_GCS_TIMEOUT"]):
+                and state.t_s - self.last_heartbeat_s > self.gcs_timeout_s()):
             self.gcs_failsafe = True
             self.counters.gcs_failsafes += 1
             mode = {GcsFailsafeAction.RTL: FlightMode.RTL, GcsFailsafeAction.HOLD:

@@ -194,7 +194,7 @@ class Emulator:
         start = self.uav.start
         self.home = Home(start.east_m, start.north_m, 0.0)
         self.autopilot = Autopilot(config.sysid, self.params, self.schedule, self.home, start,
-                                   vehicle_model(self.uav), config.dt_s)
+                                   vehicle_model(self.uav), config.dt_s, clock.speedup)
         self.links: list[Link] = []
         self.encoders: list[Encoder] = []
         self.decoders: list[Decoder] = []

@@ -105,6 +105,9 @@ def param_defs(uav: UavSpec, sysid: int) -> tuple[ParamDef, ...]:
                  "5 LAND", choices=tuple(int(a) for a in GcsFailsafeAction)),
         ParamDef("FS_GCS_TIMEOUT", 5.0, 0.5, 120.0, ParamType.REAL32, "s",
                  "controller HEARTBEAT silence (sim time) that triggers FS_GCS_ENABLE"),
+        ParamDef("FS_GCS_WALL_S", 2.5, 0.0, 60.0, ParamType.REAL32, "s",
+                 "...but never less than this much wall time (real-time ground stations "
+                 "heartbeat at 1 Hz of wall time); 0: sim time only"),
     )
 
 

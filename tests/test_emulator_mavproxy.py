@@ -1,5 +1,5 @@
 """MAVProxy (from PyPI) as the ground station: connects to `sunpatrol vehicle`, shows its
-telemetry, switches it to GUIDED and arms it. Both ends are checked: MAVProxy's console output
+telemetry and parameters, switches it to GUIDED, arms it and takes off. Both ends are checked: MAVProxy's console output
 and the emulator's own .tlog of what it sent."""
 
 from __future__ import annotations
@@ -40,8 +40,9 @@ def test_mavproxy_connects_switches_mode_and_arms(tmp_path):
         cwd=tmp_path)
     try:
         # MAVProxy reads its console from stdin; feed it the way a user would type.
-        for line, pause_s in (("", 4.0), ("mode GUIDED", 2.0), ("arm throttle", 2.5),
-                              ("status GLOBAL_POSITION_INT", 1.0), ("status HEARTBEAT", 1.0)):
+        for line, pause_s in (("", 4.0), ("param show UNI_VMAX", 1.0), ("mode GUIDED", 1.5),
+                              ("arm throttle", 2.0), ("takeoff 15", 1.0),
+                              ("status GLOBAL_POSITION_INT", 3.0), ("status HEARTBEAT", 1.0)):
             time.sleep(pause_s)
             proxy.stdin.write(line + "\n")
             proxy.stdin.flush()
@@ -57,7 +58,11 @@ def test_mavproxy_connects_switches_mode_and_arms(tmp_path):
     assert "DO_SET_MODE: ACCEPTED" in out and "Mode GUIDED" in out, out
     assert "COMPONENT_ARM_DISARM: ACCEPTED" in out and "ARMED" in out, out
     assert "GLOBAL_POSITION_INT {" in out and "custom_mode : 4" in out, out
+    assert "NAV_TAKEOFF: ACCEPTED" in out, out
+    assert "Received 16 parameters" in out and "UNI_VMAX         10.0" in out, out
     assert "fence breach" not in out
+    # MAVProxy heartbeats at 1 Hz of wall time (every 5 sim s here): no false failsafe.
+    assert "GCS failsafe" not in out and "Mode RTL" not in out, out
     # The vehicle's side: it reported GUIDED and armed after MAVProxy's commands.
     log = mavutil.mavlink_connection(str(tlog))
     armed_guided = False

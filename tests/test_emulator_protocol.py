@@ -244,7 +244,10 @@ def test_gcs_heartbeat_failsafe_then_battery_failsafe(flight):
     gs, _, _, _ = flight
     assert gs.set_param("FS_GCS_ENABLE", 5).param_value == 5      # LAND
     gs.heartbeats = False
-    hb = gs.wait_mode(LAND, timeout_s=5.0)
+    # FS_GCS_TIMEOUT is 5 sim s, but at least FS_GCS_WALL_S = 2.5 wall s (25 sim s here).
+    silent_from = time.monotonic()
+    hb = gs.wait_mode(LAND, timeout_s=8.0)
+    assert time.monotonic() - silent_from > 2.0
     assert hb is not None and hb.system_status == ML.MAV_STATE_CRITICAL
     assert any("GCS failsafe" in t for t in gs.statustexts)
     assert gs.recv("HEARTBEAT", timeout_s=10.0, condition=lambda m: m.get_srcComponent() == 1

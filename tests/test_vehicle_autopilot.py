@@ -308,6 +308,22 @@ def test_gcs_heartbeat_failsafe_actions(action, mode):
     assert ap.mode == mode and ap.gcs_failsafe
 
 
+def test_gcs_failsafe_waits_for_wall_time_at_high_speedup():
+    ap, state = airborne()
+    ap.speedup = 20.0                     # 2.5 wall s = 50 sim s
+    ap.handle(HeartbeatIn(GCS, 6), state, False)
+    state = fly(ap, state, 40.0)
+    assert ap.mode == FlightMode.GUIDED
+    state = fly(ap, state, 11.0)
+    assert ap.mode == FlightMode.RTL
+    ap2, state2 = airborne()
+    ap2.speedup = 20.0
+    ap2.params.set("FS_GCS_WALL_S", 0.0)
+    ap2.handle(HeartbeatIn(GCS, 6), state2, False)
+    fly(ap2, state2, 6.0)
+    assert ap2.mode == FlightMode.RTL
+
+
 def test_gcs_failsafe_disabled_does_nothing():
     ap, state = airborne()
     ap.params.set("FS_GCS_ENABLE", 0)
