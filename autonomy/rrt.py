@@ -18,12 +18,17 @@ Choices (documented in docs/planner.md):
   target's position at the end of each step, until the target is reached, the motion becomes
   invalid, or the horizon ends (RRT-Connect's CONNECT, for a moving goal). The valid prefix
   is kept.
+- Random samples are drawn in D within FOCUS_MARGIN_M of the box around the start and the
+  target's reachable positions, 32 per round; each is steered toward for up to EXTEND_STEPS.
 - Controls: v in {+v_cmd, -v_cmd} (the paper lets the UAV back up; |v| from the speed policy),
   omega in {-1, -1/2, 0, 1/2, 1} x Omega_max; the one whose end point lies nearest the sample.
-- Motion check: each step's arc is split into `substeps` sub-arcs; each sub-arc lies inside
-  the triangle of its chord and its two end tangents, so the three sides of every triangle are
-  checked (segments) and its three corners are checked against D (convex). A polygon cannot
-  hide inside a triangle a few metres wide, so this is exact for the arc, not an approximation.
+- Several targets (`plan_intercepts`, one Alg. 2 step): a motion's validity does not depend on
+  the target, so one tree serves them all; each plan is the branch to its own target.
+- Motion check (exact, `WorldMotionCheck`): each step's arc is split into SUBSTEPS sub-arcs;
+  each sub-arc lies inside the triangle of its chord and its two end tangents, so the three
+  sides of every triangle are checked (segments; their ends keep the corners in the convex D).
+  A polygon cannot hide inside a triangle a few metres wide, so this is exact for the arc, not
+  an approximation. The navigator plans with the conservative grid of `autonomy.plan_grid`.
 - Termination is tested at vertex times t0 + k delta, as in the paper.
 
 Pure: no clock except the injected `clock` (used only for the deadline and `plan_time_s`),

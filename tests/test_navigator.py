@@ -7,7 +7,6 @@ import math
 from dataclasses import replace
 
 import numpy as np
-import pytest
 
 from autonomy.bench.city import street_city
 from autonomy.navigator import (EventKind, FleetView, Mode, Navigator, NavigatorConfig,
