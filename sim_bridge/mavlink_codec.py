@@ -113,6 +113,7 @@ FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (0 << 8) | 255    # "4.5.0 official"
 NAMED_SOLAR = b"SOLAR_W"
 NAMED_SUNLIT = b"SUNLIT"
 NAMED_BLDG = b"BLDG_HITS"
+NAMED_IN_BLDG = b"IN_BLDG"
 STATUSTEXT_LEN = 50
 
 
@@ -311,7 +312,7 @@ class Encoder:
         self._ext = mavlink.MAVLink_extended_sys_state_message(0, 0)
         # One object per name: pymavlink packs char fields from a private raw copy.
         self._nvf = tuple(mavlink.MAVLink_named_value_float_message(0, name, 0.0)
-                          for name in (NAMED_SOLAR, NAMED_SUNLIT, NAMED_BLDG))
+                          for name in (NAMED_SOLAR, NAMED_SUNLIT, NAMED_BLDG, NAMED_IN_BLDG))
         self._builders = {
             MsgId.HEARTBEAT: self._heartbeat, MsgId.SYS_STATUS: self._sys_status,
             MsgId.SYSTEM_TIME: self._system_time, MsgId.GPS_RAW_INT: self._gps_raw,
@@ -330,7 +331,7 @@ class Encoder:
 
     # --- streams --------------------------------------------------------------------------
     def stream(self, msg_id: MsgId, snap: Snapshot) -> list[bytes]:
-        """The frames of one stream message (NAMED_VALUE_FLOAT is three named values)."""
+        """The frames of one stream message (NAMED_VALUE_FLOAT is four named values)."""
         frame = self._builders[msg_id](snap)
         return frame if isinstance(frame, list) else [frame]
 
@@ -441,7 +442,8 @@ class Encoder:
 
     def _named_values(self, s: Snapshot) -> list[bytes]:
         boot_ms = _boot_ms(s)
-        values = (s.state.solar_w, 1.0 if s.state.sunlit else 0.0, float(s.building_entries))
+        values = (s.state.solar_w, 1.0 if s.state.sunlit else 0.0, float(s.building_entries),
+                  1.0 if s.in_building else 0.0)
         out = []
         for m, value in zip(self._nvf, values):
             m.time_boot_ms = boot_ms

@@ -387,6 +387,8 @@ def test_entering_a_building_is_reported(city_file):
         gs.streaming = lambda: gs.velocity_body(5.0, 0.0)        # east, into 'low'
         assert gs.recv("STATUSTEXT", timeout_s=10.0,
                        condition=lambda m: "Entered building" in m.text) is not None
+        assert gs.recv("NAMED_VALUE_FLOAT", condition=lambda m: m.name == "IN_BLDG"
+                       and m.value == 1.0) is not None
         gs.streaming = None
         assert gs.recv("NAMED_VALUE_FLOAT", condition=lambda m: m.name == "BLDG_HITS"
                        and m.value == 1.0) is not None

@@ -515,7 +515,8 @@ def test_encoder_frames_parse_back_with_our_conventions():
     e, n = GEO.to_local(gpi.lat * 1e-7, gpi.lon * 1e-7)
     assert (e, n) == pytest.approx((300.0, 200.0), abs=0.02)
     names = {m.name: m.value for m in got["NAMED_VALUE_FLOAT"]}
-    assert names == {"SOLAR_W": pytest.approx(70.0), "SUNLIT": 1.0, "BLDG_HITS": 0.0}
+    assert names == {"SOLAR_W": pytest.approx(70.0), "SUNLIT": 1.0, "BLDG_HITS": 0.0,
+                     "IN_BLDG": 0.0}
     bat = got["BATTERY_STATUS"][0]
     assert bat.current_battery * bat.voltages[0] * 1e-5 == pytest.approx(60.0, rel=0.01)
     assert bat.energy_consumed == 5
