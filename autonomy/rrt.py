@@ -65,8 +65,9 @@ CONNECT_STEPS = 80
 CONNECT_CHUNK = 8
 # Steps a pursuit continues inside R, for the camera to see past a wall.
 CONNECT_CLOSE_STEPS = 3
-# Node budget of a tree shared by n targets, in units of max_nodes.
-NODE_BUDGET_SHARE = lambda n: 1.0
+# Node budget of a tree shared by several targets, in units of max_nodes: one tree for n
+# targets replaces n trees, but n x max_nodes would let one hard target stall a decision.
+SHARED_TREE_BUDGET = 2.0
 # Entries of a motion check's time -> sun memo before it is cleared.
 _SUN_MEMO_SIZE = 100_000
 # Probe length for the start check: a point is valid when a zero-length move from it is.
@@ -458,9 +459,10 @@ def plan_intercepts(start: VehicleState, targets: Sequence[Trajectory], world,
     grows (goal samples biased toward every target not yet reached) until each target is
     reached or the budgets run out. The motions' validity does not depend on the target, so a
     single tree serves all of them; each plan is the tree's branch to its target's first
-    intercept vertex. Budgets scale with the number of targets: max_nodes and deadline_s each
-    per target. A plan's `nodes` and `plan_time_s` are the tree's size and the elapsed time when
-    that plan was settled."""
+    intercept vertex. Budgets: the tree may grow to max_nodes vertices (SHARED_TREE_BUDGET x
+    max_nodes when it serves more than one target); the deadline is deadline_s per target. A
+    plan's `nodes` and `plan_time_s` are the tree's size and the elapsed time when that plan's
+    target was first reached."""
     began = clock()
     n_t = len(targets)
     check = is_valid if is_valid is not None else WorldMotionCheck(world)
@@ -470,7 +472,8 @@ def plan_intercepts(start: VehicleState, targets: Sequence[Trajectory], world,
     v_cmd = float(speed_m_s) if speed_m_s is not None else cruise_speed_m_s(model, settings)
     v_cmd = min(abs(v_cmd), model.max_speed_m_s)
     controls = Controls.build(v_cmd, model.max_yaw_rate_rad_s, dt)
-    node_budget = max(2, int(settings.max_nodes * NODE_BUDGET_SHARE(n_t)))
+    share = SHARED_TREE_BUDGET if n_t > 1 else 1.0
+    node_budget = max(2, int(settings.max_nodes * share))
     deadline_s = settings.deadline_s * max(1, n_t)
     results: list[InterceptPlan | None] = [None] * n_t
 
