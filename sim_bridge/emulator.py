@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import select
 import signal
+import socket
 import struct
 import sys
 import time
@@ -74,6 +75,21 @@ def vehicle_model(uav: UavSpec) -> VehicleModel:
                         solar=uav.solar)
 
 
+def _check_udp_port_free(url: str) -> None:
+    """mavutil binds UDP listeners with SO_REUSEADDR, which on Linux lets a second vehicle
+    share a port silently; a probe bind without it turns that into a clear error."""
+    _, _, rest = url.partition(":")
+    host, _, port = rest.rpartition(":")
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((host, int(port)))
+    except OSError as exc:
+        raise UserError(f"cannot listen on {url!r}: {exc.strerror} (another vehicle or ground "
+                        f"station on that port?)") from exc
+    finally:
+        probe.close()
+
+
 class Link:
     """Byte transport for one MAVLink endpoint. pymavlink's mavutil supplies the sockets (so the
     URLs mean exactly what they mean to MAVProxy); all framing is left to the codec."""
@@ -82,6 +98,8 @@ class Link:
         check_url(url)
         self.url = url
         self.datagram = url.startswith("udp")
+        if url.startswith(("udpin:", "udp:")):
+            _check_udp_port_free(url)
         try:
             self.conn = mavutil.mavlink_connection(url, source_system=sysid,
                                                    source_component=1)

@@ -539,6 +539,32 @@ def test_cli_bad_arguments_are_one_line_errors(city_file, args, message):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
+def test_two_vehicles_cannot_share_a_listening_port(city_file):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    args = [sys.executable, "-m", "fleet.cli", "vehicle", "--scenario", str(city_file),
+            "--mavlink", f"udpin:127.0.0.1:{port}", "--speedup", str(SPEEDUP)]
+    first = subprocess.Popen([*args, "--id", str(IN_SUN)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline:       # wait until it holds the port
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                try:
+                    s.bind(("127.0.0.1", port))
+                except OSError:
+                    break
+            time.sleep(0.1)
+        r = subprocess.run([*args, "--id", str(EMPTY)], capture_output=True, text=True,
+                           timeout=30)
+        assert r.returncode == 2 and "cannot listen on" in r.stderr, r.stderr
+        assert first.poll() is None
+    finally:
+        first.terminate()
+        first.communicate(timeout=10)
+
+
 def test_cli_missing_scenario_file(tmp_path):
     r = subprocess.run([sys.executable, "-m", "fleet.cli", "vehicle", "--id", "0", "--scenario",
                         str(tmp_path / "nope.yaml"), "--mavlink", "udpout:127.0.0.1:14550"],
