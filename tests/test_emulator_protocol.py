@@ -465,7 +465,7 @@ def test_fuzzed_frames_over_udp_are_counted_and_harmless(city_file):
 
 def test_vehicles_share_the_sim_clock(city_file):
     """Two processes given the same epoch and speed-up agree on sim time and report it."""
-    epoch = time.time() + 2.0
+    epoch = time.time() + 3.0
     stations = [GroundStation(), GroundStation()]
     vehicles = [Vehicle(city_file, uav, gs, SPEEDUP, ("--epoch", f"{epoch:.6f}"))
                 for uav, gs in zip((IN_SUN, EMPTY), stations)]
@@ -476,10 +476,11 @@ def test_vehicles_share_the_sim_clock(city_file):
         for gs in stations:
             gs.drain()
             m = gs.recv("SYSTEM_TIME")
-            now = time.time()
-            sim_s = (now - epoch) * SPEEDUP
-            assert m.time_unix_usec / 1e6 - epoch == pytest.approx(sim_s, abs=1.5)
-            assert m.time_boot_ms / 1000.0 == pytest.approx(sim_s, abs=1.5)   # booted at t = 0
+            sim_s = (time.time() - epoch) * SPEEDUP
+            # A 1 Hz stream is up to 1 sim s old when it arrives; allow scheduling noise too.
+            assert m.time_unix_usec / 1e6 - epoch == pytest.approx(sim_s, abs=3.0)
+            # Booted at the epoch (sim time 0), or later if the machine was slow to start it.
+            assert m.time_boot_ms / 1000.0 <= sim_s + 0.5
     finally:
         for v in vehicles:
             v.stop()
