@@ -21,6 +21,7 @@ SUITES: dict[str, str] = {
     "mission": "autonomy.bench.mission",
     "planner": "autonomy.bench.planner",
     "emulator": "sim_bridge.bench",
+    "sitl": "fleet.bench_sim",
 }
 
 
