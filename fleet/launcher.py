@@ -329,7 +329,8 @@ class Launcher:
                 continue
             last = _last_line(child.log_path)
             when = f"at t={t:.1f} s" if t >= 0 else "before the start"
-            raise LaunchFailed(f"{child.name} exited with code {rc} {when}"
+            how = f"was killed by {_signal_name(-rc)}" if rc < 0 else f"exited with code {rc}"
+            raise LaunchFailed(f"{child.name} {how} {when}"
                                f"{': ' + last if last else ''} (log: {child.log_path})")
 
     def _poll_notify(self) -> None:
@@ -441,6 +442,13 @@ def _killpg(pgid: int, sig: int) -> None:
         os.killpg(pgid, sig)
     except (ProcessLookupError, PermissionError):
         pass
+
+
+def _signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
 
 
 def _last_line(path: Path) -> str:

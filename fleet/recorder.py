@@ -22,6 +22,7 @@ then STATUS=<json> about twice a wall second), which is how `sunpatrol sim` show
 from __future__ import annotations
 
 import bisect
+import importlib
 import json
 import math
 import os
@@ -581,6 +582,10 @@ def main(config: RecorderConfig) -> int:
                                 on_presence=rec.on_presence)
             with FleetBus(config.bus, ObserverRole(), now_s=clock.now_s, handlers=handlers) as bus:
                 notify.send("READY=1\nSTATUS=" + json.dumps(rec.status(clock.now_s())))
+                if config.plots:
+                    # matplotlib takes seconds to import: do it while the fleet flies, not after.
+                    threading.Thread(target=importlib.import_module, args=("autonomy.plots",),
+                                     daemon=True).start()
                 finished = _loop(rec, udp, decoder, clock, stop, notify, writer)
                 if finished:
                     end_wall = time.monotonic() + config.end_grace_wall_s
