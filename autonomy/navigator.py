@@ -41,11 +41,15 @@ import numpy as np
 from autonomy.choice import candidates, choose, partition, uncertainty
 from autonomy.plan_grid import GridMotionCheck
 from autonomy.rrt import (TURN_FRACTIONS, InterceptPlan, MotionCheck, PlanStatus,
-                          WorldMotionCheck, cruise_speed_m_s, is_valid, move_many,
-                          plan_intercepts)
+                          WorldMotionCheck, arc_coefficients, cruise_speed_m_s, is_valid,
+                          move_many, plan_intercepts)
 from autonomy.scenario import PlannerSettings
 from autonomy.trajectory import Trajectory
 from autonomy.vehicle import UnicycleCommand, VehicleModel, VehicleState, move
+
+
+# Points per step at which the energy-margin rule asks whether the arc is sunlit.
+SUN_SAMPLES = 4
 
 
 @dataclass(frozen=True)
@@ -134,6 +138,7 @@ class NavigatorState:
     chosen_at_s: float = -math.inf
     plan: InterceptPlan | None = None
     plan_track: Trajectory | None = None    # the prediction the plan was made against
+    plan_may_shade: bool = False            # energy-margin rule: the plan crosses shadow
     checked_at_s: float = -math.inf
     retry_at_s: float = -math.inf
     avoiding: tuple[int, ...] = ()
@@ -153,7 +158,8 @@ class Navigator:
                  settings: PlannerSettings, rng: np.random.Generator, *,
                  config: NavigatorConfig = NavigatorConfig(),
                  motion_check: MotionCheck | None = None,
-                 clock: Callable[[], float] = time.perf_counter) -> None:
+                 clock: Callable[[], float] = time.perf_counter,
+                 mission_end_s: float | None = None) -> None:
         self.uav_id = uav_id
         self.world = world
         self.model = model
@@ -163,6 +169,11 @@ class Navigator:
         self.config = config
         self.check = motion_check if motion_check is not None else GridMotionCheck(world)
         self._exact = WorldMotionCheck(world)
+        # shadow_rule energy_margin: plans may cross shadow when the battery allows it.
+        self.margin_rule = settings.shadow_rule == "energy_margin"
+        self._free = GridMotionCheck(world, shadows=False) if self.margin_rule else None
+        self._free_exact = WorldMotionCheck(world, shadows=False) if self.margin_rule else None
+        self.mission_end_s = mission_end_s
         self.clock = clock
         self.speed_m_s = cruise_speed_m_s(model, settings)
         self.state = NavigatorState()
@@ -179,7 +190,8 @@ class Navigator:
                              battery_capacity_j=spec.battery_capacity_j, power=spec.power,
                              solar=spec.solar)
         return cls(spec.id, world, model, spec.footprint_radius_m, scenario.planner, rng,
-                   config=config, motion_check=motion_check, clock=clock)
+                   config=config, motion_check=motion_check, clock=clock,
+                   mission_end_s=scenario.duration_s)
 
     # --- public ---------------------------------------------------------------------------
     @property
@@ -258,30 +270,78 @@ class Navigator:
             return replace(st, mode=Mode.FALLBACK, nn=None, plan=None, plan_track=None,
                            retry_at_s=t_s + self.config.retry_period_s,
                            stats=replace(stats, failed_decisions=stats.failed_decisions + 1))
+        shade = self._crosses_shadow(best.plan, own.t_s)
         events.append(NavEvent(t_s, EventKind.CHOSE, best.target_id,
                                f"L={best.plan.length_m:.0f} m gamma={best.gamma:.1f} "
-                               f"score={best.score:.4g}"))
+                               f"score={best.score:.4g}" + (" via shadow" if shade else "")))
         return replace(st, mode=Mode.PURSUE, nn=best.target_id, chosen_at_s=t_s,
                        plan=best.plan, plan_track=by_id[best.target_id].trajectory,
-                       checked_at_s=t_s, stats=stats)
+                       plan_may_shade=shade, checked_at_s=t_s, stats=stats)
 
     def _plan(self, own: VehicleState, trajectory: Trajectory) -> InterceptPlan:
         return self._plans(own, [trajectory])[0]
 
     def _plans(self, own: VehicleState, trajectories: Sequence[Trajectory]
                ) -> tuple[InterceptPlan, ...]:
-        """Alg. 1 to every trajectory from the current state, one shared tree."""
+        """Alg. 1 to every trajectory from the current state, one shared tree. With the
+        energy-margin rule, first without the shadow constraint; a target whose shadow-crossing
+        plan the battery cannot afford is planned again in sun only."""
+        if not self.margin_rule:
+            return self._plan_with(self.check, self._exact, own, trajectories)
+        free = self._plan_with(self._free, self._free_exact, own, trajectories)
+        good = [p.found and self.affordable(p, own) for p in free]
+        redo = [tr for tr, g in zip(trajectories, good) if not g]
+        sunny = iter(self._plan_with(self.check, self._exact, own, redo) if redo else ())
+        return tuple(p if g else next(sunny) for p, g in zip(free, good))
+
+    def _plan_with(self, check: MotionCheck, exact: MotionCheck, own: VehicleState,
+                   trajectories: Sequence[Trajectory]) -> tuple[InterceptPlan, ...]:
         plans = plan_intercepts(own, trajectories, self.world, self.model, self.radius_m,
-                                self.settings, self.rng, is_valid=self.check, clock=self.clock,
+                                self.settings, self.rng, is_valid=check, clock=self.clock,
                                 speed_m_s=self.speed_m_s)
-        if plans and plans[0].status is PlanStatus.START_INVALID and not isinstance(
-                self.check, WorldMotionCheck):
+        if plans and plans[0].status is PlanStatus.START_INVALID and check is not exact:
             # A fast check is conservative: a start inside its margin (e.g. a scenario start
             # close to a wall) may still be legal. The exact check decides then.
             plans = plan_intercepts(own, trajectories, self.world, self.model, self.radius_m,
-                                    self.settings, self.rng, is_valid=self._exact,
+                                    self.settings, self.rng, is_valid=exact,
                                     clock=self.clock, speed_m_s=self.speed_m_s)
         return plans
+
+    def affordable(self, plan: InterceptPlan, own: VehicleState) -> bool:
+        """Energy-margin rule: along the plan the battery stays above 0, and at the mission's
+        end (or the plan's end when the navigator was not told it) it still holds
+        `energy_reserve_j`, assuming sun and cruise speed after the plan. Harvest over a
+        step counts the share of SUN_SAMPLES points along its arc that are sunlit."""
+        energy = float(own.energy_j)
+        cap = self.model.battery_capacity_j
+        steps = plan.path[:-1]
+        if steps:
+            a = np.array([[p.east_m, p.north_m, p.heading_rad, p.speed_m_s, p.yaw_rate_rad_s,
+                           p.t_s] for p in steps])
+            u = (np.arange(SUN_SAMPLES) + 0.5) / SUN_SAMPLES * plan.step_s
+            ca, cb = arc_coefficients(a[:, 3:4], a[:, 4:5], u[None, :])
+            c, s_ = np.cos(a[:, 2:3]), np.sin(a[:, 2:3])
+            px, py = a[:, 0:1] + ca * c + cb * s_, a[:, 1:2] + ca * s_ - cb * c
+            lit = np.zeros(px.shape)
+            suns: dict[object, list[int]] = {}
+            for i, t in enumerate(a[:, 5]):
+                suns.setdefault(self.world.sun_state(float(t)), []).append(i)
+            for rows in suns.values():
+                pts = np.column_stack([px[rows].ravel(), py[rows].ravel()])
+                lit[rows] = self.world.sunlit(pts, float(a[rows[0], 5])).reshape(len(rows), -1)
+            share = lit.mean(axis=1)
+            for i, p in enumerate(steps):
+                harvest = self.model.solar.power_w(self.world.sun_elevation_rad(p.t_s)) * share[i]
+                energy = min(cap, energy + (harvest - self.model.power.power_w(p.speed_m_s))
+                             * plan.step_s)
+                if energy <= 0.0:
+                    return False
+        t_end = plan.intercept_t_s if plan.intercept_t_s is not None else own.t_s
+        rest_s = max(0.0, (self.mission_end_s if self.mission_end_s is not None else t_end)
+                     - t_end)
+        drift_w = (self.model.solar.power_w(self.world.sun_elevation_rad(t_end))
+                   - self.model.power.power_w(self.speed_m_s))
+        return min(cap, energy + rest_s * drift_w) >= self.settings.energy_reserve_j
 
     def _replan(self, st: NavigatorState, t_s: float, own: VehicleState,
                 by_id: Mapping[int, TargetView], why: str,
@@ -297,6 +357,7 @@ class Navigator:
             return replace(st, mode=Mode.DECIDE, nn=None, plan=None, stats=stats)
         events.append(NavEvent(t_s, EventKind.REPLANNED, st.nn, why))
         return replace(st, plan=plan, plan_track=target.trajectory, checked_at_s=t_s,
+                       plan_may_shade=self._crosses_shadow(plan, own.t_s),
                        stats=stats)
 
     def _pursuit_status(self, st: NavigatorState, t_s: float, own: VehicleState,
@@ -330,19 +391,31 @@ class Navigator:
             return st, "UAV off its planned path"
         if t_s - st.checked_at_s >= self.config.revalidate_period_s:
             st = replace(st, checked_at_s=t_s)
-            if not self._rest_valid(st.plan, own.t_s):
+            if not self._rest_valid(st.plan, own.t_s, st.plan_may_shade, own):
                 return st, "rest of the path no longer valid"
         return st, ""
 
-    def _rest_valid(self, plan: InterceptPlan, t_s: float) -> bool:
+    def _rest_valid(self, plan: InterceptPlan, t_s: float, may_shade: bool = False,
+                    own: VehicleState | None = None) -> bool:
+        """Does the rest of the path (from the step containing t) pass the motion check -- the
+        sun-only one, or for a plan that may cross shadow the buildings-only one plus the
+        energy-margin rule from `own`'s battery?"""
         rest = [p for p in plan.path[:-1] if p.t_s + plan.step_s > t_s]
         if not rest:
             return True
         a = np.array([[p.east_m, p.north_m, p.heading_rad, p.speed_m_s, p.yaw_rate_rad_s,
                        p.t_s] for p in rest])
-        ok = is_valid(self.check, a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5],
+        check = self._free if may_shade else self.check
+        ok = is_valid(check, a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5],
                       plan.step_s)
-        return bool(ok.all())
+        if not ok.all():
+            return False
+        if may_shade and own is not None:
+            return self.affordable(replace(plan, path=tuple(rest) + plan.path[-1:]), own)
+        return True
+
+    def _crosses_shadow(self, plan: InterceptPlan, t_s: float) -> bool:
+        return self.margin_rule and plan.found and not self._rest_valid(plan, t_s)
 
     # --- safe flight ----------------------------------------------------------------------
     def _controls(self) -> tuple[np.ndarray, np.ndarray]:

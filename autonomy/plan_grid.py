@@ -60,10 +60,14 @@ class _Grid:
 class GridMotionCheck:
     """A `autonomy.rrt.MotionCheck` backed by conservative grids of one world (see module)."""
 
-    def __init__(self, world, cell_m: float = 1.0, spacing_m: float = 1.0) -> None:
+    def __init__(self, world, cell_m: float = 1.0, spacing_m: float = 1.0, *,
+                 shadows: bool = True) -> None:
+        """`shadows=False`: buildings and D only (for plans that may cross shadow when the
+        battery allows, `shadow_rule: energy_margin`)."""
         if cell_m <= 0 or spacing_m <= 0:
             raise ValueError("cell_m and spacing_m must be positive")
         self.world = world
+        self.shadows = bool(shadows)
         self.cell_m = float(cell_m)
         self.spacing_m = float(spacing_m)
         self.margin_m = self.cell_m * math.sqrt(0.5) + 0.5 * self.spacing_m
@@ -83,7 +87,8 @@ class GridMotionCheck:
         return sun
 
     def grid(self, t_s: float) -> _Grid:
-        sun = self._sun(float(t_s))
+        # Without shadows the grid does not depend on the sun: one key.
+        sun = self._sun(float(t_s)) if self.shadows else None
         grid = self._grids.get(sun)
         if grid is None:
             grid = self._build(float(t_s), sun)
@@ -98,7 +103,7 @@ class GridMotionCheck:
         c = self.cell_m
         nx = max(1, int(math.ceil((a.east_max_m - a.east_min_m) / c)))
         ny = max(1, int(math.ceil((a.north_max_m - a.north_min_m) / c)))
-        if sun.elevation_rad <= 0.0:
+        if sun is not None and sun.elevation_rad <= 0.0:
             return _Grid(a.east_min_m, a.north_min_m, c, np.zeros((nx + 2, ny + 2), dtype=bool))
         cx = a.east_min_m + c * (np.arange(nx) + 0.5)
         cy = a.north_min_m + c * (np.arange(ny) + 0.5)
@@ -108,7 +113,8 @@ class GridMotionCheck:
         r = self.margin_m
         free = ((gx - r >= a.east_min_m) & (gx + r <= a.east_max_m)
                 & (gy - r >= a.north_min_m) & (gy + r <= a.north_max_m))
-        for geom in (self._obstacles_grown, _grown(self.world.shadows(t_s), self.margin_m)):
+        shade = _grown(self.world.shadows(t_s), self.margin_m) if sun is not None else None
+        for geom in (self._obstacles_grown, shade):
             if geom is not None:
                 free &= ~rasterize(geom, a.east_min_m, a.north_min_m, c, nx, ny)
         padded = np.zeros((nx + 2, ny + 2), dtype=bool)

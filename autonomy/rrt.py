@@ -136,8 +136,10 @@ class WorldMotionCheck:
     """The default check: inside D, clear of buildings taller than z (with the world's safety
     radius) and never inside a shadow (the paper's no-margin rule), with the sun of time t."""
 
-    def __init__(self, world) -> None:
+    def __init__(self, world, *, shadows: bool = True) -> None:
+        """`shadows=False`: buildings and D only (`shadow_rule: energy_margin`)."""
         self.world = world
+        self.shadows = bool(shadows)
         self._sun_by_t: dict[float, object] = {}
 
     def _sun(self, t_s: float):
@@ -159,7 +161,7 @@ class WorldMotionCheck:
         if idx.size:
             ok[idx] = self.world.obstacle_free(a_xy[idx], b_xy[idx])
         idx = np.flatnonzero(ok)
-        if idx.size:
+        if idx.size and self.shadows:
             t_lo, t_hi = float(t[idx].min()), float(t[idx].max())
             sun_lo = self._sun(t_lo)
             # The sun moves one way over a plan's horizon: equal at both ends means constant.

@@ -8,13 +8,15 @@ from dataclasses import replace
 
 import numpy as np
 
+import pytest
+
 from autonomy.bench.city import street_city
 from autonomy.navigator import (EventKind, FleetView, Mode, Navigator, NavigatorConfig,
                                 PeerView, TargetView)
 from autonomy.scenario import (Area, Building, GeoOrigin, PlannerSettings, Scenario, SunSpec,
                                SunState, TargetSpec, Waypoint)
 from autonomy.trajectory import Trajectory
-from autonomy.vehicle import VehicleModel, VehicleState, step
+from autonomy.vehicle import VehicleModel, VehicleState, move, step
 from autonomy.world import World
 
 Z = 65.0
@@ -259,3 +261,46 @@ def test_garbage_inputs_do_not_crash_and_the_command_is_safe():
     assert out.mode in (Mode.PURSUE, Mode.FALLBACK)
     out = nav.update(1.0, state(300.0, 300.0, t=1.0), FleetView(), [])
     assert all(math.isfinite(v) for v in (out.command.speed_m_s, out.command.yaw_rate_rad_s))
+
+
+def shade_band_world(rule: str):
+    # Sun from the east, 20 deg up: the tower at x 400-450 throws a shadow at z reaching
+    # (120 - 65) / tan 20 deg = 151 m west, across the straight line from the UAV to the target.
+    tower = box("t", 400.0, 250.0, 450.0, 350.0, 120.0)
+    target = still(0, 320.0, 500.0)
+    sc = scenario([tower], [target], sun=SunState(math.radians(90.0), math.radians(20.0)),
+                  planner=PlannerSettings(shadow_rule=rule, energy_reserve_j=0.0))
+    world = World.from_scenario(sc)
+    assert not world.sunlit(np.array([[320.0, 300.0]]))[0]
+    return world, Trajectory.from_spec(target), sc
+
+
+def shaded_share(world, plan):
+    pts = [move(p.east_m, p.north_m, p.heading_rad, p.speed_m_s, p.yaw_rate_rad_s, f / 8)[:2]
+           for p in plan.path[:-1] for f in range(8)]
+    return 1.0 - world.sunlit(np.array(pts)).mean()
+
+
+@pytest.mark.parametrize("energy_j, expect_shadow", [(3.0e5, True), (2.0e4, False)])
+def test_energy_margin_rule_crosses_shadow_only_when_the_battery_allows(energy_j,
+                                                                         expect_shadow):
+    world, target, sc = shade_band_world("energy_margin")
+    nav = Navigator(0, world, MODEL, R, sc.planner, np.random.default_rng(0),
+                    mission_end_s=500.0)
+    s = replace(state(320.0, 100.0, heading=math.pi / 2), energy_j=energy_j)
+    out = nav.update(0.0, s, FleetView(), [TargetView(0, 320.0, 500.0, target)])
+    assert out.mode is Mode.PURSUE
+    plan = nav.state.plan
+    assert nav.state.plan_may_shade is expect_shadow
+    assert bool(shaded_share(world, plan) > 0.0) is expect_shadow
+    assert ("via shadow" in out.events[-1].detail) is expect_shadow
+
+
+def test_no_margin_rule_never_plans_through_shadow():
+    world, target, sc = shade_band_world("no_margin")
+    nav = Navigator(0, world, MODEL, R, sc.planner, np.random.default_rng(0),
+                    mission_end_s=500.0)
+    s = replace(state(320.0, 100.0, heading=math.pi / 2), energy_j=3.0e5)
+    out = nav.update(0.0, s, FleetView(), [TargetView(0, 320.0, 500.0, target)])
+    assert out.mode is Mode.PURSUE and not nav.state.plan_may_shade
+    assert shaded_share(world, nav.state.plan) == 0.0
