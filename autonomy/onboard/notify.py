@@ -24,11 +24,15 @@ class Notifier:
         env = os.environ if environ is None else environ
         address = env.get("NOTIFY_SOCKET", "")
         self.sent = 0
+        self.dropped = 0
         self._sock: socket.socket | None = None
         self._address: str | bytes | None = None
         if address:
             self._address = ("\0" + address[1:]) if address.startswith("@") else address
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            # Never wait on the manager: a full receive queue drops the message instead of
+            # stalling the control loop (the next WATCHDOG/STATUS comes soon enough).
+            self._sock.setblocking(False)
         usec = env.get("WATCHDOG_USEC", "")
         pid = env.get("WATCHDOG_PID", "")
         self.watchdog_usec = int(usec) if usec.isdigit() and int(usec) > 0 else None
@@ -45,7 +49,8 @@ class Notifier:
         try:
             self._sock.sendto("\n".join(lines).encode("utf-8"), self._address)
         except OSError:
-            return False    # systemd gone or socket full: nothing useful to do about it
+            self.dropped += 1   # systemd gone or its queue full: nothing useful to do about it
+            return False
         self.sent += 1
         return True
 

@@ -19,8 +19,10 @@ for. Setpoints keep flowing meanwhile, so their gaps stay far below GUID_TIMEOUT
 
 from __future__ import annotations
 
+import faulthandler
 import math
 import signal
+import sys
 import threading
 import time
 from collections import deque
@@ -153,6 +155,7 @@ class Service:
         self._last_status_wall = -math.inf
         self._last_setpoint_s: float | None = None
         self.max_setpoint_gap_s = 0.0
+        self.max_tracking_error_m = 0.0
         self.setpoints = 0
         self.visits_recorded = 0
         self.link_losses = 0
@@ -163,6 +166,7 @@ class Service:
         self._durations = {True: deque(maxlen=LEAD_WINDOW), False: deque(maxlen=LEAD_WINDOW)}
         self.nav_updates = 0
         self._last_t_nav = -math.inf
+        self._published_claim: int | None = None
 
     # ------------------------------------------------------------------ helpers
     def _check_stop(self) -> None:
@@ -349,6 +353,8 @@ class Service:
                                 sp.yaw_rate_rad_s)
         with self._lock:
             self.command = sp.command
+        if sp.tracking_error_m is not None:
+            self.max_tracking_error_m = max(self.max_tracking_error_m, sp.tracking_error_m)
         if self._last_setpoint_s is not None:
             self.max_setpoint_gap_s = max(self.max_setpoint_gap_s, t - self._last_setpoint_s)
         self._last_setpoint_s = t
@@ -371,8 +377,14 @@ class Service:
             self._publish_state(self.now_s(), force=True)
 
     # ------------------------------------------------------------------ fleet
+    def _current_claim(self) -> int | None:
+        g = self.guidance
+        return g.claim if (g is not None and self.mode_name == "mission") else None
+
     def _publish_state(self, t: float, force: bool = False) -> None:
-        if self.bus is None or (not force and t - self._last_state_s
+        # A changed claim goes out at once: the others must not pick the same target.
+        changed = self._current_claim() != self._published_claim
+        if self.bus is None or (not force and not changed and t - self._last_state_s
                                 < self.config.mission.state_period_s):
             return
         self._last_state_s = t
@@ -388,8 +400,8 @@ class Service:
                 rep.heading_rad, abs(rep.speed_m_s),
                 pct / 100.0 * self.model.battery_capacity_j, pct, mode, sunlit))
         g = self.guidance
-        flying = self.mode_name == "mission"
-        claim = g.claim if (g is not None and flying) else None
+        claim = self._current_claim()
+        self._published_claim = claim
         self.bus.publish_claim(Claim(self.config.uav_id, t, claim,
                                      g.intercept_t_s if claim is not None else None))
         self._log_partition(t)
@@ -583,7 +595,9 @@ class Service:
         self.log.info("status", t_s=t, mode=self.mode_name, nn=g.nn if g else None,
                       visits=self.visits_recorded, setpoints=self.setpoints,
                       max_setpoint_gap_s=self.max_setpoint_gap_s, rejected=rejected,
-                      nav_updates=self.nav_updates)
+                      nav_updates=self.nav_updates, max_tracking_error_m=self.max_tracking_error_m,
+                      lag_s=t - (self.reported.t_s if self.reported else t))
+        self.max_tracking_error_m = 0.0
 
     def run(self) -> int:
         from fleet.bus import BusConfig, FleetBus, Handlers, UavRole
@@ -615,6 +629,14 @@ class Service:
                 self.close_visits()
                 self.end(why)
                 self.bus = None
+                rejections = {r.value: n for r, n in bus.rejections().items() if n}
+                ledger = bus.ledger
+                self.log.info("fleet_summary", accepted=bus.accepted,
+                              rejected=sum(rejections.values()),
+                              reasons=",".join(f"{k}:{v}" for k, v in rejections.items()) or "-",
+                              ledger=";".join(f"{tid}:{v.start_s:.2f}-{v.end_s:.2f}"
+                                              for tid in ledger.target_ids
+                                              for v in ledger.visits(tid)) or "-")
         finally:
             self._planner_run.clear()
             self.stop.set()
@@ -662,6 +684,11 @@ class Service:
 
 def main(config: OnboardConfig) -> int:
     from sim_bridge.clock import SimClock
+    # The planner thread is CPU-bound Python: hand the GIL over more often than every 5 ms,
+    # so the control loop's setpoints and telemetry do not wait behind a plan.
+    sys.setswitchinterval(0.001)
+    # `kill -USR1 PID` dumps every thread's stack to stderr: how to see where a hung service is.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     log = EventLog(config.log_level, uav=config.uav_id)
     epoch = config.epoch_unix_s if config.epoch_unix_s is not None else time.time()
     clock = SimClock(epoch, config.speedup)

@@ -1,0 +1,165 @@
+"""The onboard service against the real emulator and target emulator: separate processes,
+real UDP MAVLink, real zenoh sessions on 127.0.0.1 with multicast scouting off."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from autonomy.coverage import merge_visits, visits_from_samples
+from autonomy.onboard.store import MissionStore
+from autonomy.scenario_load import load_scenario
+from autonomy.trajectory import Trajectory
+from autonomy.world import World
+from tests.onboard_helpers import (SCENARIO, ZENOH, Run, free_udp_port, kill, read_tlog,
+                                   track_xy)
+
+SPEEDUP = 8.0
+GUID_TIMEOUT_S = 3.0        # the emulator's default
+
+
+class NotifyListener:
+    """A fake systemd: a real AF_UNIX datagram socket, read by a thread as systemd would."""
+
+    def __init__(self, tmp_path):
+        self.path = tmp_path / "notify.sock"
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(str(self.path))
+        self.sock.settimeout(0.1)
+        self.messages: list[str] = []
+        self._run = True
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        while self._run:
+            try:
+                self.messages.append(self.sock.recv(4096).decode())
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+
+    def close(self) -> None:
+        self._run = False
+        self._thread.join(timeout=2)
+        self.sock.close()
+
+
+def _raw_session(run: Run) -> zenoh.Session:
+    config = zenoh.Config.from_file(str(ZENOH))
+    config.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
+    config.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{run.zenoh_port}"]))
+    return zenoh.open(config)
+
+
+def _coverage_visits(scenario, world, t, xy, up, merge_gap_s):
+    """Definition 1 recomputed from the vehicle's own telemetry."""
+    radius = scenario.uavs[1].footprint_radius_m
+    out = {}
+    for spec in scenario.targets:
+        q = Trajectory.from_spec(spec).positions(t)
+        near = (np.hypot(*(xy - q).T) <= radius) & (up > 1.0)
+        flags = near.copy()
+        if near.any():
+            flags[near] = world.camera_los(xy[near], q[near])
+        out[spec.id] = merge_visits(visits_from_samples(t, flags), merge_gap_s)
+    return out
+
+
+def _matches(a, b, tol_s: float) -> bool:
+    return any(abs(x.start_s - y.start_s) <= tol_s and abs(x.end_s - y.end_s) <= tol_s
+               for x in a for y in b)
+
+
+def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path):
+    run = Run.new(tmp_path, SPEEDUP)
+    port = free_udp_port()
+    tlog = tmp_path / "v1.tlog"
+    notify = NotifyListener(tmp_path)
+    state = tmp_path / "state"
+    targets = run.targets()
+    vehicle = run.vehicle(1, port, tlog)
+    service = run.onboard(1, port, run.config("onboard.yaml", end_action="hold"), state,
+                          env={"NOTIFY_SOCKET": str(notify.path), "WATCHDOG_USEC": "2000000"})
+    session = None
+    try:
+        service.wait_event("ready", 30)
+        time.sleep(0.2)
+        assert any("READY=1" in n for n in notify.messages)
+        service.wait_event("airborne", 30)
+        # Bad payloads from a raw session: garbage, wrong version, spoofed id, oversized.
+        session = _raw_session(run)
+        time.sleep(1.0)
+        prefix = f"sunpatrol/{run.fleet}"
+        bad = [(f"{prefix}/uav/7/state", b"\xff not json"),
+               (f"{prefix}/uav/7/state", json.dumps({"v": 99, "type": "uav_state"}).encode()),
+               (f"{prefix}/uav/7/claim", json.dumps({"v": 1, "type": "claim", "uav_id": 0,
+                                                     "t_s": 1.0, "target_id": 1,
+                                                     "intercept_t_s": 2.0}).encode()),
+               (f"{prefix}/target/3/state", b"x" * 70000)]
+        for key, data in bad * 3:
+            session.put(key, data)
+        service.wait_event("visit", 90)
+        service.signal(signal.SIGTERM)
+        assert service.wait(30) == 0
+        time.sleep(0.2)
+    finally:
+        if session is not None:
+            session.close()
+        service.stop()
+        time.sleep(1.0)          # let the vehicle log its LOITER heartbeats
+        vehicle.stop()
+        targets.stop()
+        notify.close()
+
+    joined = "\n".join(notify.messages)
+    assert "READY=1" in joined and "WATCHDOG=1" in joined and "STOPPING=1" in joined
+    assert joined.index("READY=1") < joined.index("STOPPING=1")
+    assert "STATUS=" in joined
+    end = service.events("end_action")[-1]
+    assert end["action"] == "hold" and end["mode"] == "LOITER" and end["result"] == "ACCEPTED"
+    summary = service.events("fleet_summary")[-1]
+    assert int(summary["rejected"]) >= len(bad) * 3
+    for reason in ("malformed", "unknown_version", "spoofed", "oversized"):
+        assert reason in summary["reasons"]
+
+    scenario = load_scenario(SCENARIO)
+    samples = read_tlog(tlog, run.epoch, {"GLOBAL_POSITION_INT", "HEARTBEAT",
+                                          "SET_POSITION_TARGET_LOCAL_NED"})
+    t, xy, up = track_xy(samples, scenario.origin)
+    assert up.max() > 0.95 * scenario.altitude_m
+    # The vehicle ended in LOITER (custom_mode 5), as the configured end action says.
+    modes = [s.msg.custom_mode for s in samples if s.kind == "HEARTBEAT"
+             and s.msg.get_srcSystem() == 2]
+    assert modes[-1] == 5
+    # Setpoints: >= 10 Hz of vehicle time while flying the mission, gaps below GUID_TIMEOUT.
+    sp = np.array([s.t_s for s in samples if s.kind == "SET_POSITION_TARGET_LOCAL_NED"])
+    assert len(sp) > 50
+    gaps = np.diff(sp)
+    assert gaps.max() < GUID_TIMEOUT_S
+    assert np.median(gaps) <= 0.1 + 0.02
+
+    recorded = MissionStore(state, 1).loaded
+    assert recorded.skipped == 0 and recorded.visits
+    world = World.from_scenario(scenario)
+    truth = _coverage_visits(scenario, world, t, xy, up, merge_gap_s=0.35)
+    # Every visit the service recorded is one the telemetry shows, and vice versa (within
+    # the telemetry period and the link latency at this speed-up), up to the SIGTERM.
+    t_stop = max(v.end_s for vs in recorded.visits.values() for v in vs)
+    tol = 1.0
+    for tid, visits in recorded.visits.items():
+        for v in visits:
+            assert _matches([v], truth[tid], tol), (tid, v, truth[tid])
+    for tid, visits in truth.items():
+        for v in visits:
+            if v.end_s < t_stop - tol and v.end_s - v.start_s > 0.3:
+                assert _matches([v], recorded.visits.get(tid, ()), tol), (tid, v, recorded)
