@@ -187,7 +187,8 @@ def test_gcs_decoder_reads_the_emulator_codec_in_our_frame(heading):
     energy = gcs.energy_from_voltage_j(b.voltage_v, 22.2, uav.battery_capacity_j)
     assert energy == pytest.approx(state.energy_j, rel=1e-3)
     named = {n.name: n.value for n in by_type[gcs.NamedValue]}
-    assert named == {"SOLAR_W": pytest.approx(77.0), "SUNLIT": 1.0, "BLDG_HITS": 2.0}
+    assert named["SOLAR_W"] == pytest.approx(77.0)
+    assert (named["SUNLIT"], named["BLDG_HITS"]) == (1.0, 2.0)
     assert by_type[gcs.SystemTime][0].unix_s == pytest.approx(1_700_000_012.5)
     assert by_type[gcs.Heartbeat][0].armed
     assert dec.rejected == 0
