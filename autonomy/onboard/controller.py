@@ -19,6 +19,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from autonomy.onboard.config import ControlSettings
 from autonomy.rrt import InterceptPlan
 from autonomy.vehicle import UnicycleCommand, VehicleModel, move, wrap_angle
@@ -92,3 +94,27 @@ def setpoint(t_s: float, east_m: float, north_m: float, up_m: float, heading_rad
     climb = _clamp(settings.altitude_gain_1_s * (altitude_m - up_m), model.max_climb_rate_m_s)
     return Setpoint(v * math.cos(heading_rad), v * math.sin(heading_rad), climb, omega,
                     UnicycleCommand(v, omega, climb), error)
+
+
+GUARD_SAMPLES = 4
+
+
+def safe(sp: Setpoint, east_m: float, north_m: float, up_m: float, heading_rad: float,
+         horizon_s: float, world) -> bool:
+    """Does holding this setpoint for `horizon_s` stay out of every building (eq. 7)? The last
+    line of defence against a plan or a safe-flight command made for a slightly different
+    state than the reported one. Tested on the arc's samples against the true prisms (not
+    the planner's safety margin, which a tracking error may already have put the UAV in)."""
+    cmd = sp.command
+    pts = []
+    for k in range(1, GUARD_SAMPLES + 1):
+        dt = horizon_s * k / GUARD_SAMPLES
+        x, y, _ = move(east_m, north_m, heading_rad, cmd.speed_m_s, cmd.yaw_rate_rad_s, dt)
+        pts.append((x, y, up_m + cmd.climb_rate_m_s * dt))
+    return not bool(world.inside_building(np.array(pts)).any())
+
+
+def hover(sp: Setpoint) -> Setpoint:
+    """Stop where it is (a multicopter may: v = 0 is inside eq. 2's limits)."""
+    return Setpoint(0.0, 0.0, sp.climb_m_s, 0.0, UnicycleCommand(0.0, 0.0, sp.climb_m_s),
+                    sp.tracking_error_m)

@@ -57,6 +57,7 @@ VISIT_PUBLISH_PERIOD_S = 1.0     # a visit going on is republished this often (s
 LEAD_WINDOW = 8                  # updates the planning lead is estimated over
 LEAD_MARGIN = 1.5
 PEER_EXTRAPOLATE_MAX_S = 5.0
+GUARD_HORIZON_S = 1.5          # the setpoint held this long must stay clear of buildings
 
 
 class Stop(Exception):
@@ -156,6 +157,7 @@ class Service:
         self._last_setpoint_s: float | None = None
         self.max_setpoint_gap_s = 0.0
         self.max_tracking_error_m = 0.0
+        self.guard_stops = 0
         self.setpoints = 0
         self.visits_recorded = 0
         self.link_losses = 0
@@ -349,6 +351,13 @@ class Service:
         sp = controller.setpoint(t, rep.east_m, rep.north_m, rep.up_m, rep.heading_rad, plan,
                                  fallback, self.config.altitude_m, self.model,
                                  self.config.control)
+        if not controller.safe(sp, rep.east_m, rep.north_m, rep.up_m, rep.heading_rad, GUARD_HORIZON_S,
+                               self.world):
+            sp = controller.hover(sp)
+            self.guard_stops += 1
+            if self.guard_stops % 50 == 1:
+                self.log.warning("guard_hover", t_s=t, count=self.guard_stops,
+                                 east_m=rep.east_m, north_m=rep.north_m)
         self.link.send_velocity(sp.vel_east_m_s, sp.vel_north_m_s, sp.climb_m_s,
                                 sp.yaw_rate_rad_s)
         with self._lock:
@@ -646,7 +655,7 @@ class Service:
                 self.store.close()
             if self.link is not None:
                 self.link.close()
-        self.log.info("exit", why=why, setpoints=self.setpoints,
+        self.log.info("exit", why=why, setpoints=self.setpoints, guard_stops=self.guard_stops,
                       max_setpoint_gap_s=self.max_setpoint_gap_s, visits=self.visits_recorded,
                       link_losses=self.link_losses)
         return 0
