@@ -4,10 +4,10 @@
 The guidance laws (docs/emulator.md has the same in prose), with h the heading, K_* the UNI_*
 gains and every output clamped to the unicycle limits of eq. 2:
 
-* velocity target (world frame, or body frame rotated by h): v = projection of the horizontal
-  velocity on the heading (negative = backing up); omega = the target yaw rate if given, else
-  K_yaw * (target yaw - h) if a yaw is given, else K_yaw * (direction of the velocity - h).
-  A body-frame target (vx forward, vy 0, yaw_rate) therefore sets (v, omega) directly.
+* velocity target: v = projection of the horizontal velocity on the heading (negative = backing
+  up; in the body frame simply the forward component); omega = the target yaw rate if given,
+  else K_yaw * (target yaw - h) if a yaw is given, else K_yaw * (direction of the velocity - h).
+  A body-frame target (vx forward, vy 0, yaw_rate) therefore sets (v, omega) exactly.
 * position target: with e the bearing to the target minus h, the vehicle drives forwards when
   the target is ahead (|e| < 90 deg) and backwards when it is behind:
   v = min(K_pos * distance, V_max) * cos(e), omega = K_yaw * e (or e - 180 deg backing up);
@@ -58,6 +58,8 @@ class PositionTarget:
 
 @dataclass(frozen=True)
 class VelocityTarget:
+    """World frame (east, north, up) or, with `body_frame`, (forward, left, up)."""
+
     east_m_s: float
     north_m_s: float
     up_m_s: float
@@ -347,8 +349,9 @@ class Autopilot:
         if heading is not None and body:
             heading = wrap_angle(state.heading_rad + heading)
         velocity = msg.velocity_m_s
+        world_velocity = velocity
         if velocity is not None and body:
-            velocity = _rotate(velocity, state.heading_rad)
+            world_velocity = _rotate(velocity, state.heading_rad)
         if msg.position_m is not None:
             pe, pn, pu = msg.position_m
             if msg.frame == TargetFrame.LOCAL_OFFSET:
@@ -360,10 +363,12 @@ class Autopilot:
                 self.counters.setpoints_rejected += 1
                 self.target = HoldTarget(state.up_m)
                 return []
-            ff = (velocity[0], velocity[1]) if velocity is not None else None
+            ff = (world_velocity[0], world_velocity[1]) if world_velocity is not None else None
             self.target = PositionTarget(pe, pn, max(0.0, pu), heading, ff, t_s)
             return []
         assert velocity is not None
+        # A body-frame velocity stays in the body frame: "forward" keeps meaning forward as
+        # the unicycle turns (ArduCopter fixes it in the earth frame at receipt instead).
         self.target = VelocityTarget(velocity[0], velocity[1], velocity[2], heading,
                                      msg.yaw_rate_rad_s, body, t_s)
         return []
@@ -420,15 +425,18 @@ class Autopilot:
 
     def _velocity(self, target: VelocityTarget, state: VehicleState) -> UnicycleCommand:
         h = state.heading_rad
-        ve, vn = target.east_m_s, target.north_m_s
-        v = ve * math.cos(h) + vn * math.sin(h)
+        a, b = target.east_m_s, target.north_m_s
+        if target.body_frame:
+            v, bearing = a, math.atan2(b, a)            # forward, left: bearing from the nose
+        else:
+            v, bearing = a * math.cos(h) + b * math.sin(h), wrap_angle(math.atan2(b, a) - h)
         k_yaw = self.params["UNI_YAW_P"]
         if target.yaw_rate_rad_s is not None:
             omega = target.yaw_rate_rad_s
         elif target.heading_rad is not None:
             omega = k_yaw * wrap_angle(target.heading_rad - h)
-        elif math.hypot(ve, vn) > 1e-6:
-            omega = k_yaw * wrap_angle(math.atan2(vn, ve) - h)
+        elif math.hypot(a, b) > 1e-6:
+            omega = k_yaw * bearing
         else:
             omega = 0.0
         return UnicycleCommand(v, omega, target.up_m_s)

@@ -370,7 +370,7 @@ class Encoder:
         m = self._gps
         st = s.state
         lat, lon = self.geo.to_latlon(st.east_m, st.north_m)
-        m.time_usec = int(s.boot_s * 1e6)
+        m.time_usec = int(round(s.boot_s * 1e6))
         m.lat = int(round(lat * 1e7))
         m.lon = int(round(lon * 1e7))
         m.alt = int(round((self.geo.origin.alt_m + st.up_m) * 1000.0))
@@ -458,7 +458,7 @@ class Encoder:
             int(round(lat * 1e7)), int(round(lon * 1e7)),
             int(round((self.geo.origin.alt_m + h.up_m) * 1000.0)),
             h.north_m, h.east_m, -h.up_m, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
-            int(s.boot_s * 1e6))
+            int(round(s.boot_s * 1e6)))
         return self._pack(msg)
 
     def _version(self, s: Snapshot) -> bytes:
@@ -497,7 +497,7 @@ class Encoder:
 
 
 def _boot_ms(s: Snapshot) -> int:
-    return int(s.boot_s * 1000.0) & 0xFFFFFFFF
+    return int(round(s.boot_s * 1000.0)) & 0xFFFFFFFF
 
 
 def _cdeg(heading_rad: float) -> int:

@@ -573,6 +573,25 @@ def test_two_vehicles_cannot_share_a_listening_port(city_file):
         first.communicate(timeout=10)
 
 
+def test_rates_and_duration_from_the_command_line(city_file):
+    gs = GroundStation()
+    v = Vehicle(city_file, IN_SUN, gs, 20.0, ("--rate", "GPS_RAW_INT=2", "--rate", "VFR_HUD=0",
+                                            "--duration", "40"))
+    try:
+        gs.wait_heartbeat()
+        msgs = gs.collect(1.0, ["GPS_RAW_INT", "VFR_HUD"])
+        gps = [m.time_usec for m in msgs if m.get_type() == "GPS_RAW_INT"]
+        assert {b - a for a, b in zip(gps, gps[1:])} == {500_000}
+        assert not any(m.get_type() == "VFR_HUD" for m in msgs)
+        # --duration: it stops by itself at 40 sim s (2 wall s at 20x) with status 0.
+        assert v.proc.wait(timeout=20) == 0
+        stats = v.stop()
+        assert "sim 40.0 s, " in stats
+    finally:
+        v.stop()
+        gs.close()
+
+
 def test_cli_missing_scenario_file(tmp_path):
     r = subprocess.run([sys.executable, "-m", "fleet.cli", "vehicle", "--id", "0", "--scenario",
                         str(tmp_path / "nope.yaml"), "--mavlink", "udpout:127.0.0.1:14550"],

@@ -524,3 +524,47 @@ def test_encoder_frames_parse_back_with_our_conventions():
     seqs = [m.get_seq() for ms in got.values() for m in ms]
     assert len(set(seqs)) == len(seqs)
     assert np.all(np.isfinite([lpn.x, lpn.y, lpn.z]))
+
+
+# --- the emulator's tick pipeline is the shared vehicle step ------------------------------------
+
+def test_emulator_ticks_are_the_shared_step(tmp_path):
+    """Driving the in-process Emulator (real UDP link to a local socket) gives exactly the states
+    that `autonomy.vehicle.step` gives for the same commands: one physics for both harnesses."""
+    import socket
+
+    from autonomy.vehicle import UnicycleCommand
+    from sim_bridge.emulator import Emulator, EmulatorConfig
+
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    config = EmulatorConfig(uav_id=IN_SUN, sysid=SYSID, scenario=CITY,
+                            mavlink_url=f"udpout:127.0.0.1:{sink.getsockname()[1]}")
+    emu = Emulator(config, SimClock(0.0, 1.0), WORLD)
+    emu.open()
+    try:
+        emu.boot(0.0)
+        mav = client()
+        for msg in (mavlink.MAVLink_command_long_message(SYSID, 1, 176, 0, 1, 4, 0, 0, 0, 0, 0),
+                    mavlink.MAVLink_command_long_message(SYSID, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)):
+            emu.receive(0, msg.pack(mav))
+            mav.seq += 1
+        assert emu.autopilot.armed
+        # Climb by a velocity target, then fly a constant (v, omega) arc.
+        reference = emu.state
+        model = emu.autopilot.model()
+        for k in range(150):
+            vz = -2.0 if k < 30 else 0.0
+            sp = setpoint_local(mavlink.MAV_FRAME_BODY_NED, MASK_VEL_YAW_RATE,
+                                vel=(0.0 if k < 30 else 7.0, 0.0, vz), yaw_rate=-0.25)
+            emu.receive(0, sp.pack(mav))
+            mav.seq = (mav.seq + 1) % 256
+            emu.tick()
+            cmd = UnicycleCommand(0.0 if k < 30 else 7.0, 0.25, -vz)
+            reference = step(reference, cmd, config.dt_s, model, WORLD)
+            assert emu.state == reference
+        assert emu.state.up_m == pytest.approx(60.0 * 0.1, abs=1e-9)
+        assert emu.state.energy_j < CITY.uavs[IN_SUN].start_energy_j
+    finally:
+        emu.close()
+        sink.close()
