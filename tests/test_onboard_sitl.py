@@ -80,6 +80,7 @@ def _matches(a, b, tol_s: float) -> bool:
                for x in a for y in b)
 
 
+@pytest.mark.slow
 def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path):
     run = Run.new(tmp_path, SPEEDUP)
     port = free_udp_port()
@@ -106,9 +107,20 @@ def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path
                                                      "t_s": 1.0, "target_id": 1,
                                                      "intercept_t_s": 2.0}).encode()),
                (f"{prefix}/target/3/state", b"x" * 70000)]
-        for key, data in bad * 3:
-            session.put(key, data)
+        for _ in range(10):           # over a second: the routes to the service settle
+            for key, data in bad:
+                session.put(key, data)
+            time.sleep(0.1)
         service.wait_event("visit", 90)
+        # Link loss: the autopilot falls silent for longer than 3 s of vehicle time; the
+        # service notices, keeps trying, and resumes from the vehicle's state when it is back.
+        vehicle.signal(signal.SIGSTOP)
+        time.sleep(5.0 / SPEEDUP + 0.6)
+        vehicle.signal(signal.SIGCONT)
+        service.wait_event("link_lost", 20)
+        service.wait_event("resume_in_flight", 30)
+        service.wait_event("mission", 30, where=lambda e: len(service.events("mission")) > 1)
+        time.sleep(1.0)
         service.signal(signal.SIGTERM)
         assert service.wait(30) == 0
         time.sleep(0.2)
@@ -128,7 +140,7 @@ def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path
     end = service.events("end_action")[-1]
     assert end["action"] == "hold" and end["mode"] == "LOITER" and end["result"] == "ACCEPTED"
     summary = service.events("fleet_summary")[-1]
-    assert int(summary["rejected"]) >= len(bad) * 3
+    assert int(summary["rejected"]) >= len(bad)
     for reason in ("malformed", "unknown_version", "spoofed", "oversized"):
         assert reason in summary["reasons"]
 
@@ -145,7 +157,13 @@ def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path
     sp = np.array([s.t_s for s in samples if s.kind == "SET_POSITION_TARGET_LOCAL_NED"])
     assert len(sp) > 50
     gaps = np.diff(sp)
-    assert gaps.max() < GUID_TIMEOUT_S
+    # The one long gap is the link loss (the vehicle was stopped), none other.
+    lost_s = float(service.events("link_lost")[-1]["t_s"])
+    long = np.flatnonzero(gaps >= GUID_TIMEOUT_S)
+    assert len(long) <= 1
+    for k in long:
+        assert sp[k] - 1.0 <= lost_s <= sp[k + 1] + 1.0
+    gaps = np.delete(gaps, long)
     assert np.median(gaps) <= 0.1 + 0.02
 
     recorded = MissionStore(state, 1).loaded
@@ -156,10 +174,22 @@ def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path
     # the telemetry period and the link latency at this speed-up), up to the SIGTERM.
     t_stop = max(v.end_s for vs in recorded.visits.values() for v in vs)
     tol = 1.0
+    # Around the link loss the service saw nothing: there a visit need only overlap.
+    blind = (lost_s - 3.0 - tol, lost_s + 6.0 / SPEEDUP * SPEEDUP + 10.0)
+
+    def in_blind(v) -> bool:
+        return v.start_s <= blind[1] and v.end_s >= blind[0]
+
+    def overlaps(v, others) -> bool:
+        return any(v.start_s <= o.end_s and o.start_s <= v.end_s for o in others)
+
     for tid, visits in recorded.visits.items():
         for v in visits:
-            assert _matches([v], truth[tid], tol), (tid, v, truth[tid])
+            if in_blind(v):
+                assert overlaps(v, truth[tid]), (tid, v, truth[tid])
+            else:
+                assert _matches([v], truth[tid], tol), (tid, v, truth[tid])
     for tid, visits in truth.items():
         for v in visits:
-            if v.end_s < t_stop - tol and v.end_s - v.start_s > 0.3:
+            if v.end_s < t_stop - tol and v.end_s - v.start_s > 0.3 and not in_blind(v):
                 assert _matches([v], recorded.visits.get(tid, ()), tol), (tid, v, recorded)

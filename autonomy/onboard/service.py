@@ -681,6 +681,7 @@ class Service:
             except LinkLost:
                 self.link_losses += 1
                 self._planner_run.clear()
+                self._last_setpoint_s = None     # the gap while lost is not a control gap
                 self.mode_name = "link_lost"
                 self.close_visits()
                 self.log.warning("link_lost", t_s=self.now_s(),
