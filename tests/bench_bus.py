@@ -11,15 +11,13 @@ from __future__ import annotations
 import argparse
 import signal
 import statistics
-import sys
 import time
 import timeit
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # busnet, when run as a script
-
+# Run as a script, Python puts this folder first on the path, so the test helpers import.
 from busnet import SITL_CONFIG, Peer, endpoint, fleet_name, free_port, wait_for  # noqa: E402
 from fleet import codec  # noqa: E402
 from fleet.bus import BusConfig, FleetBus, Handlers, ObserverRole  # noqa: E402
