@@ -42,7 +42,6 @@ TAKEOFF_DONE_M = 0.2                # takeoff complete within this of the target
 MAX_ALTITUDE_M = 1000.0
 MAX_INTERVAL_US = 60e6              # SET_MESSAGE_INTERVAL: slowest stream accepted
 MIN_INTERVAL_US = 1e3
-MAV_TYPE_GCS = 6
 INFO_MESSAGES = {MsgId.AUTOPILOT_VERSION}        # on request only, never streamed
 
 

@@ -42,7 +42,7 @@ DEFAULT_DT_S = 0.1                  # sim seconds; cli_vehicle repeats it (keep 
 POLL_EVERY_TICKS = 10          # while catching up, look at the links this often
 MAX_DATAGRAMS_PER_POLL = 256   # bound on input handled per poll: a flood cannot stall physics
 REJECT_REPORT_PERIOD_S = 10.0  # sim seconds between "rejected N frames" STATUSTEXTs
-MAX_SLEEP_WALL_S = 0.05
+MAX_SLEEP_WALL_S = 0.05      # longest single wait, so SIGTERM and a changed clock are seen soon
 
 
 @dataclass(frozen=True)
