@@ -13,7 +13,6 @@ import signal
 import statistics
 import time
 import timeit
-from pathlib import Path
 
 import numpy as np
 
