@@ -171,8 +171,15 @@ class Link:
             pass    # a peer going away must not stop the vehicle
 
     def close(self) -> None:
+        conn = self.conn
+        if not self.datagram and conn.port is None:
+            # mavutil's close() assumes a live connection; a tcpin link still has its listener.
+            listen = getattr(conn, "listen", None)
+            if listen is not None:
+                listen.close()
+            return
         try:
-            self.conn.close()
+            conn.close()
         except OSError:
             pass
 

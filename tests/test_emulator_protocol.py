@@ -528,6 +528,38 @@ def test_tcp_link(city_file):
         proc.communicate(timeout=10)
 
 
+def test_tcp_client_link_survives_the_peer_closing(city_file):
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    server.settimeout(20.0)
+    port = server.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "vehicle", "--id", str(IN_SUN),
+                             "--scenario", str(city_file), "--mavlink", f"tcp:127.0.0.1:{port}",
+                             "--speedup", str(SPEEDUP)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        conn, _ = server.accept()
+        conn.settimeout(10.0)
+        parser = mavlink.MAVLink(None)
+        parser.robust_parsing = True
+        kinds = set()
+        deadline = time.monotonic() + 10.0
+        while "HEARTBEAT" not in kinds and time.monotonic() < deadline:
+            for m in parser.parse_buffer(conn.recv(4096)) or []:
+                kinds.add(m.get_type())
+        assert "HEARTBEAT" in kinds
+        conn.close()                                  # the ground station goes away
+        time.sleep(1.0)
+        assert proc.poll() is None                    # the vehicle flies on
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+        server.close()
+    assert "vehicle 1:" in err and "Traceback" not in err
+
+
 @pytest.mark.parametrize("args,message", [
     (["--mavlink", "udp:nowhere"], "bad MAVLink URL"),
     (["--mavlink", "serial:/dev/ttyS0:57600"], "bad MAVLink URL"),
