@@ -4,7 +4,6 @@ real UDP MAVLink, real zenoh sessions on 127.0.0.1 with multicast scouting off."
 from __future__ import annotations
 
 import json
-import math
 import signal
 import socket
 import threading
@@ -19,7 +18,7 @@ from autonomy.onboard.store import MissionStore
 from autonomy.scenario_load import load_scenario
 from autonomy.trajectory import Trajectory
 from autonomy.world import World
-from tests.onboard_helpers import (SCENARIO, ZENOH, Run, free_udp_port, kill, read_tlog,
+from tests.onboard_helpers import (SCENARIO, ZENOH, Run, free_udp_port, read_tlog,
                                    track_xy)
 
 SPEEDUP = 8.0

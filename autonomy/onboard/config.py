@@ -9,7 +9,7 @@ Relative paths in the file (scenario, zenoh config) are relative to the file's d
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any, Mapping

@@ -26,13 +26,12 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
 from autonomy.choice import partition
-from autonomy.coverage import Visit
 from autonomy.navigator import (FleetView, Mode, NavigatorConfig, Navigator, PeerView,
                                 TargetView)
 from autonomy.onboard import controller
