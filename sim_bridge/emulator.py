@@ -98,6 +98,12 @@ class Link:
         check_url(url)
         self.url = url
         self.datagram = url.startswith("udp")
+        host = url.partition(":")[2].rpartition(":")[0]
+        try:
+            socket.getaddrinfo(host, None)
+        except OSError as exc:
+            # mavutil would swallow this on every send and the vehicle would talk to no one.
+            raise UserError(f"cannot resolve the host of MAVLink link {url!r}: {exc}") from exc
         if url.startswith(("udpin:", "udp:")):
             _check_udp_port_free(url)
         try:

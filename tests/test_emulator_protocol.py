@@ -567,6 +567,7 @@ def test_tcp_client_link_survives_the_peer_closing(city_file):
     (["--mavlink", "udpout:127.0.0.1:14550", "--speedup", "-3"], "--speedup"),
     (["--mavlink", "udpout:127.0.0.1:14550", "--rate", "FOO=3"], "unknown message"),
     (["--mavlink", "udpout:127.0.0.1:14550", "--sysid", "300"], "system id"),
+    (["--mavlink", "udpout:no-such-host.invalid:14550"], "cannot resolve"),
 ])
 def test_cli_bad_arguments_are_one_line_errors(city_file, args, message):
     base = ["--id", "0", "--scenario", str(city_file)]
