@@ -75,9 +75,10 @@ def param_defs(uav: UavSpec, sysid: int) -> tuple[ParamDef, ...]:
     return (
         ParamDef("SYSID_THISMAV", float(sysid), 1, 255, ParamType.INT8, "",
                  "MAVLink system id of this vehicle (set with --id)", read_only=True),
-        ParamDef("UNI_VMAX", uav.max_speed_m_s, 0.0, 50.0, ParamType.REAL32, "m/s",
+        # Ranges as the scenario loader's, so any scenario's default is a valid value.
+        ParamDef("UNI_VMAX", uav.max_speed_m_s, 0.0, 100.0, ParamType.REAL32, "m/s",
                  "V_max of eq. 2: limit on |v|, forwards and backwards"),
-        ParamDef("UNI_WMAX", uav.max_yaw_rate_rad_s, 0.0, 5.0, ParamType.REAL32, "rad/s",
+        ParamDef("UNI_WMAX", uav.max_yaw_rate_rad_s, 0.0, 20.0, ParamType.REAL32, "rad/s",
                  "Omega_max of eq. 2: limit on |omega|"),
         ParamDef("UNI_CLIMB", 2.5, 0.1, 10.0, ParamType.REAL32, "m/s",
                  "limit on climb and descent rate (takeoff, land, altitude targets)"),
@@ -89,7 +90,7 @@ def param_defs(uav: UavSpec, sysid: int) -> tuple[ParamDef, ...]:
                  "altitude error -> climb-rate gain"),
         ParamDef("WP_RADIUS_M", 2.0, 0.1, 100.0, ParamType.REAL32, "m",
                  "a position target closer than this counts as reached (stop)"),
-        ParamDef("BATT_CAP_WH", uav.battery_capacity_j / J_PER_WH, 0.01, 1e5, ParamType.REAL32,
+        ParamDef("BATT_CAP_WH", uav.battery_capacity_j / J_PER_WH, 1e-6, 1e5, ParamType.REAL32,
                  "Wh", "battery capacity Q_max; changing it keeps the stored energy (clamped)"),
         ParamDef("BATT_VOLT_NOM", 22.2, 1.0, 100.0, ParamType.REAL32, "V",
                  "pack voltage at 100 %; reported voltage falls linearly to 80 % of it at 0 %"),
