@@ -325,7 +325,7 @@ class Launcher:
             finished_in_time = child.role in ("vehicle", "targets") and t >= T - 1.0
             if child.role == "recorder" and rc == 0 and (self.out / REPORT_FILE).exists():
                 continue
-            if rc == 0 and (finished_in_time or child.role == "onboard" and t >= T):
+            if rc == 0 and (finished_in_time or child.role == "onboard" and t >= T - 1.0):
                 continue
             last = _last_line(child.log_path)
             when = f"at t={t:.1f} s" if t >= 0 else "before the start"
