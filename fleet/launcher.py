@@ -192,6 +192,7 @@ class Launcher:
         self.out = config.out_dir
         self._notify: NotifyListener | None = None
         self.timeline: dict[str, float] = {"launch": time.time()}
+        self.ports: dict = {}
 
     # ------------------------------------------------------------ setup
 
@@ -221,7 +222,7 @@ class Launcher:
         peer_cfg = write_zenoh_config(c.zenoh_config_file, sitl / "zenoh-peer.json5",
                                       ["tcp/127.0.0.1:0"], [hub])
         return {"scenario": scenario_yaml, "hub_cfg": hub_cfg, "peer_cfg": peer_cfg,
-                "gcs_port": free_port(socket.SOCK_DGRAM)}
+                "hub_port": hub_port, "gcs_port": free_port(socket.SOCK_DGRAM)}
 
     def _spawn(self, name: str, role: str, argv: list[str], env_extra: dict | None = None) -> Child:
         log_path = self.out / LOGS_DIR / f"{name}.log"
@@ -229,7 +230,8 @@ class Launcher:
         log = open(log_path, "wb")
         try:
             popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log,
-                                     stderr=subprocess.STDOUT, env=env, start_new_session=True)
+                                     stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                     preexec_fn=_die_with_parent)
         except OSError as exc:
             raise LaunchFailed(f"cannot start {name}: {exc.strerror}") from exc
         finally:
@@ -276,8 +278,11 @@ class Launcher:
             "--zenoh-config", str(files["peer_cfg"]), "--fleet", c.fleet, *clock,
             "--duration", T])
         onboard = list(c.onboard_command) if c.onboard_command else [*py, "onboard"]
+        self.ports = {"zenoh_hub": files["hub_port"], "gcs_udp": files["gcs_port"],
+                      "vehicle_udp": {}}
         for uav in c.scenario.uavs:
             port = free_port(socket.SOCK_DGRAM)
+            self.ports["vehicle_udp"][str(uav.id)] = port
             vehicle = [*py, "vehicle", "--id", str(uav.id), "--scenario", str(files["scenario"]),
                        "--mavlink", f"udpin:127.0.0.1:{port}",
                        "--gcs", f"udpout:127.0.0.1:{files['gcs_port']}",
@@ -291,6 +296,12 @@ class Launcher:
                 *onboard, "--config", str(self._onboard_yaml(files, uav.id)),
                 "--uav-id", str(uav.id), "--mavlink", f"udpout:127.0.0.1:{port}", *clock],
                 {"NOTIFY_SOCKET": self._notify.path})
+        # What ran where, for whoever debugs or attaches a ground station to this run.
+        write_json_atomic(self.out / SITL_DIR / "run.json", {
+            "epoch_unix_s": self.epoch_unix_s, "speedup": c.speedup, "fleet": c.fleet,
+            "ports": self.ports,
+            "processes": [{"name": ch.name, "pid": ch.pid, "argv": ch.argv}
+                          for ch in self.children]})
 
     # ------------------------------------------------------------ supervision
 
@@ -435,6 +446,20 @@ class Launcher:
                          "vehicle_max_lag_s": _max_lag(child.log_path)
                          if child.role == "vehicle" else None})
         return rows
+
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the launcher dies, even by SIGKILL (Linux
+    prctl; children run in their own sessions, so nothing else would tell them)."""
+    import ctypes
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass    # not Linux: the children still stop at T by themselves
 
 
 def _killpg(pgid: int, sig: int) -> None:

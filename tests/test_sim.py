@@ -268,11 +268,30 @@ def test_sim_records_the_fleet_and_leaves_nothing_behind(city_file, tmp_path):
     scenario = load_scenario(city_file)
     out = tmp_path / "run"
     proc = launch(city_file, out, speedup=10.0, tlog=True)
+    deadline = time.monotonic() + 60
+    while not (out / "sitl" / "run.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    run = json.loads((out / "sitl" / "run.json").read_text())
+    # A hostile sender on the recorder's GCS port: a frame with a broken checksum, a frame
+    # from a system id that is not in the fleet, and noise. Counted, ignored, run unharmed.
+    enc = Encoder(GeoFrame(scenario.origin), sysid=1)
+    snap = _snapshot(scenario, VehicleState(t_s=1.0, east_m=0.0, north_m=0.0, up_m=65.0,
+                                            heading_rad=0.0), 1.0)
+    good = enc.stream(MsgId.LOCAL_POSITION_NED, snap)[0]
+    stranger = Encoder(GeoFrame(scenario.origin), sysid=77).stream(MsgId.LOCAL_POSITION_NED,
+                                                                  snap)[0]
+    time.sleep(max(0.0, run["epoch_unix_s"] - time.time()) + 0.5)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        for _ in range(5):
+            s.sendto(good[:-2] + bytes([good[-2] ^ 0xFF, good[-1]]), ("127.0.0.1", run["ports"]["gcs_udp"]))
+            s.sendto(stranger, ("127.0.0.1", run["ports"]["gcs_udp"]))
+            s.sendto(b"\xfd\x09garbage" * 3, ("127.0.0.1", run["ports"]["gcs_udp"]))
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 0, stderr + stdout
     report, tracks, targets = _check_run_directory(out, scenario)
     sitl = report["sitl"]
-    assert sitl["complete"] and sitl["safety"] == [] and sitl["mavlink_rejected"] == 0
+    assert sitl["complete"] and sitl["safety"] == []
+    assert sitl["mavlink_rejected"] >= 5
     names = {p["name"] for p in sitl["processes"]}
     assert names == {"recorder", "targets", "vehicle-0", "vehicle-1", "onboard-0", "onboard-1"}
     for name in names:
@@ -395,3 +414,21 @@ def test_free_ports_are_bindable():
         port = free_port(kind)
         with socket.socket(socket.AF_INET, kind) as s:
             s.bind(("127.0.0.1", port))
+
+
+def test_children_stop_when_the_launcher_is_killed_outright(city_file, tmp_path):
+    """SIGKILL leaves the launcher no time to clean up: its children, each in its own session,
+    must still go (parent-death signal) instead of flying on as orphans."""
+    out = tmp_path / "orphans"
+    proc = launch(city_file, out, speedup=5.0)
+    deadline = time.monotonic() + 60
+    while not (out / "sitl" / "run.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    pids = [p["pid"] for p in json.loads((out / "sitl" / "run.json").read_text())["processes"]]
+    assert len(pids) == 6 and len(pids_alive(pids)) == 6
+    proc.kill()
+    proc.wait(timeout=10)
+    deadline = time.monotonic() + 20
+    while pids_alive(pids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert pids_alive(pids) == []
