@@ -139,10 +139,11 @@ class Run:
                                  f"tcp/127.0.0.1:{self.zenoh_port}", *self.clock_args()],
                     name="targets")
 
-    def vehicle(self, uav_id: int, port: int, tlog: Path) -> Proc:
+    def vehicle(self, uav_id: int, port: int, tlog: Path, gcs_port: int | None = None) -> Proc:
+        gcs = ["--gcs", f"udpout:127.0.0.1:{gcs_port}"] if gcs_port else []
         return Proc(SUNPATROL + ["vehicle", "--id", str(uav_id), "--scenario", str(SCENARIO),
                                  "--mavlink", f"udpout:127.0.0.1:{port}", "--tlog", str(tlog),
-                                 *self.clock_args()], name=f"vehicle{uav_id}")
+                                 *gcs, *self.clock_args()], name=f"vehicle{uav_id}")
 
     def config(self, name: str, **mission) -> Path:
         path = self.tmp / name

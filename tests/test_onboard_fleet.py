@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+from pymavlink import mavutil
 
 from autonomy.onboard.store import MissionStore
 from autonomy.scenario_load import load_scenario
@@ -68,7 +69,12 @@ def test_two_services_share_the_fleet_and_one_takes_over_after_kill_9(tmp_path):
         with lock:
             claims.append(c)
 
-    procs = [run.targets()] + [run.vehicle(u, ports[u], tlogs[u]) for u in ports]
+    # A ground station on UAV 0's second link: the operator who takes over at the end.
+    gcs = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=255,
+                                     source_component=190, dialect="ardupilotmega")
+    gcs_port = gcs.port.getsockname()[1]
+    procs = [run.targets(), run.vehicle(0, ports[0], tlogs[0], gcs_port),
+             run.vehicle(1, ports[1], tlogs[1])]
     services = {u: run.onboard(u, ports[u], config, states[u]) for u in ports}
     bus_config = BusConfig(ZENOH, fleet=run.fleet, listen=("tcp/127.0.0.1:0",),
                            connect=(f"tcp/127.0.0.1:{run.zenoh_port}",))
@@ -99,11 +105,18 @@ def test_two_services_share_the_fleet_and_one_takes_over_after_kill_9(tmp_path):
             services[1].wait_event("mission", 30)
             services[0].wait_event("peer_joined", 30, where=lambda e: e.get("peer") == "1")
             time.sleep(4.0)
-            for s in services.values():
-                s.signal(signal.SIGTERM)
-            for s in services.values():
-                assert s.wait(30) == 0
+            # The operator switches UAV 0 to LOITER: its service ends the mission and leaves
+            # the vehicle alone; UAV 1 ends on SIGTERM.
+            assert gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10) is not None
+            gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                      mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 5,
+                                      0, 0, 0, 0, 0)
+            services[0].wait_event("operator_override", 20)
+            assert services[0].wait(30) == 0
+            services[1].signal(signal.SIGTERM)
+            assert services[1].wait(30) == 0
     finally:
+        gcs.close()
         for s in services.values():
             s.stop()
         for p in procs:
@@ -118,6 +131,8 @@ def test_two_services_share_the_fleet_and_one_takes_over_after_kill_9(tmp_path):
     with lock:
         assert _longest_clash_s(list(claims)) < COLLISION_LIMIT_S
         assert any(c.target_id is not None for c in claims)
+
+    assert services[0].events("end_action")[-1]["action"] == "none"
 
     # Visits are shared: each service's fleet ledger holds the other's recorded visits.
     for me, other in ((0, 1), (1, 0)):

@@ -56,7 +56,9 @@ VISIT_PUBLISH_PERIOD_S = 1.0     # a visit going on is republished this often (s
 LEAD_WINDOW = 8                  # updates the planning lead is estimated over
 LEAD_MARGIN = 1.5
 PEER_EXTRAPOLATE_MAX_S = 5.0
-GUARD_HORIZON_S = 1.5          # the setpoint held this long must stay clear of buildings
+GUARD_HORIZON_S = 1.5          # the setpoint held this long must stay clear of buildings,
+GUARD_LATENCY_WALL_S = 0.05     # plus this much wall time of link and loop latency
+OVERRIDE_GRACE_S = 2.5          # vehicle seconds out of GUIDED (> a heartbeat period) = override
 
 
 class Stop(Exception):
@@ -157,6 +159,7 @@ class Service:
         self.max_setpoint_gap_s = 0.0
         self.max_tracking_error_m = 0.0
         self.guard_stops = 0
+        self._out_of_guided_since: float | None = None
         self.setpoints = 0
         self.visits_recorded = 0
         self.link_losses = 0
@@ -310,9 +313,24 @@ class Service:
             self.log.info("airborne", up_m=self.reported.up_m)
         return ok
 
-    def fly(self) -> None:
-        """The mission until T or stop; raises LinkLost."""
+    def _overridden(self, t: float) -> bool:
+        """Someone else (a pilot's switch, a ground station, the autopilot's battery
+        failsafe) took the vehicle out of GUIDED: the mission is over, by their command."""
+        hb = self.heartbeat
+        if hb is None or hb.mode == FlightMode.GUIDED:
+            self._out_of_guided_since = None
+            return False
+        if self._out_of_guided_since is None:
+            self._out_of_guided_since = t
+        if t - self._out_of_guided_since < OVERRIDE_GRACE_S:
+            return False
+        self.log.warning("operator_override", t_s=t, mode=_mode_name(hb.mode))
+        return True
+
+    def fly(self) -> str:
+        """The mission until T, an override or stop; raises LinkLost. Returns why it ended."""
         self.mode_name = "mission"
+        self._out_of_guided_since = None
         self.notifier.status(f"flying the mission (UAV {self.config.uav_id})")
         self.log.info("mission", end_s=self.config.end_s)
         self._start_planner()
@@ -324,7 +342,9 @@ class Service:
             t = self.now_s()
             if t >= self.config.end_s:
                 self.log.info("mission_time_up", t_s=t)
-                return
+                return "mission time up"
+            if self._overridden(t):
+                return "operator override"
             self._heartbeat_due(t, active=True)
             if t >= next_s:
                 self._control(t)
@@ -350,7 +370,8 @@ class Service:
         sp = controller.setpoint(t, rep.east_m, rep.north_m, rep.up_m, rep.heading_rad, plan,
                                  fallback, self.config.altitude_m, self.model,
                                  self.config.control)
-        if not controller.safe(sp, rep.east_m, rep.north_m, rep.up_m, rep.heading_rad, GUARD_HORIZON_S,
+        horizon = GUARD_HORIZON_S + GUARD_LATENCY_WALL_S * self.config.speedup
+        if not controller.safe(sp, rep.east_m, rep.north_m, rep.up_m, rep.heading_rad, horizon,
                                self.world):
             sp = controller.hover(sp)
             self.guard_stops += 1
@@ -369,6 +390,15 @@ class Service:
         self.setpoints += 1
 
     def end(self, why: str) -> None:
+        if why == "operator override":
+            # The vehicle is in someone else's hands: commanding it now would fight them.
+            self.mode_name = "hold"
+            self.log.info("end_action", why=why, action="none", mode="-", result="-")
+            if self.store is not None:
+                self.store.append_phase("ended:override", self.now_s())
+            if self.bus is not None:
+                self._publish_state(self.now_s(), force=True)
+            return
         action = self.config.mission.end_action
         mode = {EndAction.HOLD: FlightMode.LOITER, EndAction.RTL: FlightMode.RTL,
                 EndAction.LAND: FlightMode.LAND}[action]
@@ -675,8 +705,7 @@ class Service:
                     self.log.warning("setup_failed", retry_in_s=SETUP_RETRY_WALL_S)
                     time.sleep(SETUP_RETRY_WALL_S)
                     continue
-                self.fly()
-                return "mission time up"
+                return self.fly()
             except LinkLost:
                 self.link_losses += 1
                 self._planner_run.clear()
@@ -689,6 +718,13 @@ class Service:
                                      "failsafe; reconnecting")
                 self.heartbeat = None
                 self._publish_state(self.now_s(), force=True)
+
+
+def _mode_name(mode: int) -> str:
+    try:
+        return FlightMode(mode).name
+    except ValueError:
+        return str(mode)
 
 
 def main(config: OnboardConfig) -> int:
