@@ -56,7 +56,7 @@ VISIT_PUBLISH_PERIOD_S = 1.0     # a visit going on is republished this often (s
 LEAD_WINDOW = 8                  # updates the planning lead is estimated over
 LEAD_MARGIN = 1.5
 PEER_EXTRAPOLATE_MAX_S = 5.0
-GUARD_HORIZON_S = 1.5          # the setpoint held this long must stay clear of buildings,
+GUARD_HORIZON_S = 0.5          # the setpoint held this long must stay clear of buildings,
 GUARD_LATENCY_WALL_S = 0.05     # plus this much wall time of link and loop latency
 OVERRIDE_GRACE_S = 2.5          # vehicle seconds out of GUIDED (> a heartbeat period) = override
 
