@@ -42,7 +42,7 @@ from autonomy.onboard.mavlink_link import (AttitudeReport, AutopilotHeartbeat, B
                                            PositionReport, Result, StatusText, Stream,
                                            SunlitReport)
 from autonomy.onboard.notify import Notifier, Watchdog
-from autonomy.onboard.store import MissionStore, state_dir
+from autonomy.onboard.store import MissionStore, StoreError, state_dir
 from autonomy.rrt import InterceptPlan
 from autonomy.trajectory import Trajectory
 from autonomy.vehicle import UnicycleCommand, VehicleModel, VehicleState, move
@@ -58,6 +58,7 @@ LEAD_MARGIN = 1.5
 PEER_EXTRAPOLATE_MAX_S = 5.0
 GUARD_HORIZON_S = 0.5          # the setpoint held this long must stay clear of buildings,
 GUARD_LATENCY_WALL_S = 0.05     # plus this much wall time of link and loop latency
+INTERNAL_ERROR_EXIT = 70        # EX_SOFTWARE: systemd's Restart=on-failure restarts us
 OVERRIDE_GRACE_S = 2.5          # vehicle seconds out of GUIDED (> a heartbeat period) = override
 
 
@@ -159,6 +160,7 @@ class Service:
         self.max_setpoint_gap_s = 0.0
         self.max_tracking_error_m = 0.0
         self.guard_stops = 0
+        self.store_errors = 0
         self._out_of_guided_since: float | None = None
         self.setpoints = 0
         self.visits_recorded = 0
@@ -520,7 +522,12 @@ class Service:
 
     def _record_visit(self, tid: int, a: float, b: float) -> None:
         from fleet.schema import VisitEvent
-        self.store.append_visit(tid, a, b)
+        try:
+            self.store.append_visit(tid, a, b)
+        except StoreError as exc:
+            # A full or failing disk must not stop the flight; the fleet still gets the visit.
+            self.store_errors += 1
+            self.log.error("store_error", error=str(exc), count=self.store_errors)
         self.bus.publish_visit(VisitEvent(self.config.uav_id, tid, a, b))
 
     def close_visits(self) -> None:
@@ -661,6 +668,12 @@ class Service:
                     why = self._phases()
                 except Stop:
                     why = "signal"
+                except Exception as exc:  # noqa: BLE001 - a bug: leave, let systemd restart us
+                    # No end action: without setpoints the autopilot holds after GUID_TIMEOUT
+                    # and the restarted service resumes from there.
+                    self.log.error("internal_error", error=f"{type(exc).__name__}: {exc}")
+                    self.notifier.stopping(f"internal error: {type(exc).__name__}")
+                    return INTERNAL_ERROR_EXIT
                 self._planner_run.clear()
                 # Still on the bus: the last visits and the final state reach the fleet.
                 self.notifier.stopping(f"ending the mission: {why}")
@@ -685,6 +698,8 @@ class Service:
             if self.link is not None:
                 self.link.close()
         self.log.info("exit", why=why, setpoints=self.setpoints, guard_stops=self.guard_stops,
+                      bad_mavlink_frames=self.link.bad_frames if self.link else 0,
+                      store_errors=self.store_errors,
                       max_setpoint_gap_s=self.max_setpoint_gap_s, visits=self.visits_recorded,
                       link_losses=self.link_losses)
         return 0
