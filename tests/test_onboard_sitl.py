@@ -192,3 +192,24 @@ def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path
         for v in visits:
             if v.end_s < t_stop - tol and v.end_s - v.start_s > 0.3 and not in_blind(v):
                 assert _matches([v], recorded.visits.get(tid, ()), tol), (tid, v, recorded)
+
+
+def test_ready_waits_for_the_autopilot_and_sigterm_without_one_exits_cleanly(tmp_path):
+    run = Run.new(tmp_path, 1.0, start_in_s=0.0)
+    notify = NotifyListener(tmp_path)
+    service = run.onboard(0, free_udp_port(), run.config("onboard.yaml"), tmp_path / "state",
+                          env={"NOTIFY_SOCKET": str(notify.path)})
+    try:
+        service.wait_event("connecting", 60)
+        time.sleep(3.0)                  # the bus is up, but no autopilot heartbeat comes
+        assert not any("READY=1" in m for m in notify.messages)
+        assert any("STATUS=waiting for the autopilot" in m for m in notify.messages)
+        service.signal(signal.SIGTERM)
+        assert service.wait(30) == 0
+        time.sleep(0.2)
+    finally:
+        service.stop()
+        notify.close()
+    assert any("STOPPING=1" in m for m in notify.messages)
+    assert not any("READY=1" in m for m in notify.messages)
+    assert service.events("exit")[-1]["why"] == "signal"

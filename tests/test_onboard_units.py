@@ -313,3 +313,24 @@ def test_a_command_never_acked_times_out_after_the_retries():
     finally:
         ap.close()
         link.close()
+
+
+def test_garbage_datagrams_are_counted_and_the_link_still_works():
+    link, ap = _link_and_autopilot(ack_after=0)
+    try:
+        port = link.conn.port.getsockname()[1]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            for junk in (b"\xfd\x09\x00\x00\x00\x07\x01\x00\x00\x00garbage-crc",
+                         b"\x00" * 300, bytes(range(256))):
+                raw.sendto(junk, ("127.0.0.1", port))
+        time.sleep(0.2)
+        before = link.bad_frames
+        for _ in range(20):
+            link.poll()
+            time.sleep(0.01)
+        assert link.bad_frames > before or link.bad_frames > 0
+        result = link.command(Command.COMPONENT_ARM_DISARM, (1.0,), timeout_s=0.3, retries=2)
+        assert result is Result.ACCEPTED
+    finally:
+        ap.close()
+        link.close()

@@ -234,17 +234,32 @@ class MavlinkLink:
         out, self._pending = self._pending, []
         if self.conn is None:
             return out
+        datagram = self.url.startswith("udp")
+        mav = self.conn.mav
         for _ in range(MAX_MESSAGES_PER_POLL):
             try:
-                m = self.conn.recv_match(blocking=False)
-            except (OSError, ValueError, TypeError, IndexError, struct.error):
+                data = self.conn.recv(4096)
+            except OSError:
+                break
+            if not data:
+                break
+            if isinstance(data, str):
+                data = data.encode("latin-1")
+            try:
+                msgs = mav.parse_buffer(bytearray(data)) or []
+            except (mavlink.MAVError, ValueError, TypeError, IndexError, struct.error):
                 self.bad_frames += 1
-                break
-            if m is None:
-                break
-            typed = self._convert(m)
-            if typed is not None:
-                out.append(typed)
+                _reset_parser(mav)
+                continue
+            if datagram and mav.buf_len() > 0:
+                # A datagram holds whole frames: a frame cut at its end will never be
+                # completed, and waiting for it would swallow the next good frames.
+                self.bad_frames += 1
+                _reset_parser(mav)
+            for m in msgs:
+                typed = self._convert(m)
+                if typed is not None:
+                    out.append(typed)
         return out
 
     def _convert(self, m) -> Inbound | None:
@@ -390,3 +405,9 @@ class MavlinkLink:
     def set_message_interval(self, stream: Stream, rate_hz: float, **kw) -> Result:
         return self.command(Command.SET_MESSAGE_INTERVAL, (int(stream), 1e6 / rate_hz), **kw)
 
+
+def _reset_parser(mav) -> None:
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+    mav.have_prefix_error = False
