@@ -68,7 +68,9 @@ class LaunchConfig:
     speedup: float = 20.0
     tlog: bool = False
     plots: bool = True
-    vehicle_dt_s: float = 0.25          # the emulators' physics tick = the in-process dt
+    vehicle_dt_s: float = 0.1           # the emulators' physics tick (their default, which the
+                                        # onboard control loop is tuned against)
+    record_dt_s: float = 0.25           # the run directory's row period (= simulate's default)
     start_delay_s: float | None = None  # None: from the number of processes
     fleet: str = "sitl"
     onboard_command: tuple[str, ...] | None = None   # None: `sunpatrol onboard`
@@ -89,6 +91,7 @@ class Child:
     max_rss_kb: int = 0
     signalled: bool = False             # we asked it to stop
     ended_wall_s: float | None = None
+    ended_sim_s: float | None = None    # sim time at which it ended
 
     @property
     def pid(self) -> int:
@@ -269,7 +272,7 @@ class Launcher:
         record = [*py, "record", "--scenario", str(files["scenario"]), "--out", str(self.out),
                   "--gcs", f"udpin:127.0.0.1:{files['gcs_port']}",
                   "--zenoh-config", str(files["hub_cfg"]), "--fleet", c.fleet,
-                  "--seed", str(c.scenario.seed), "--dt", repr(c.vehicle_dt_s), *clock]
+                  "--seed", str(c.scenario.seed), "--dt", repr(c.record_dt_s), *clock]
         if not c.plots:
             record.append("--no-plots")
         self._spawn("recorder", "recorder", record, {"NOTIFY_SOCKET": self._notify.path})
@@ -320,6 +323,7 @@ class Launcher:
             child.returncode = os.waitstatus_to_exitcode(status)
             child.popen.returncode = child.returncode
             child.ended_wall_s = time.time()
+            child.ended_sim_s = self.sim_now_s()
             if usage is not None:
                 child.cpu_s = usage.ru_utime + usage.ru_stime
                 child.max_rss_kb = usage.ru_maxrss
@@ -336,7 +340,10 @@ class Launcher:
             finished_in_time = child.role in ("vehicle", "targets") and t >= T - 1.0
             if child.role == "recorder" and rc == 0 and (self.out / REPORT_FILE).exists():
                 continue
-            if rc == 0 and (finished_in_time or child.role == "onboard" and t >= T - 1.0):
+            # An onboard service may end its own mission early and cleanly (exit 0: e.g. it
+            # yields to an operator's or failsafe's mode change); the vehicle flies on under
+            # the autopilot and the recording goes on. Emulators and recorder run to T.
+            if rc == 0 and (finished_in_time or child.role == "onboard"):
                 continue
             last = _last_line(child.log_path)
             when = f"at t={t:.1f} s" if t >= 0 else "before the start"
@@ -442,6 +449,8 @@ class Launcher:
         for child in self.children:
             rows.append({"name": child.name, "role": child.role, "pid": child.pid,
                          "returncode": child.returncode, "cpu_s": round(child.cpu_s, 3),
+                         "ended_sim_s": None if child.ended_sim_s is None
+                         else round(child.ended_sim_s, 2), "stopped_by_launcher": child.signalled,
                          "max_rss_mb": round(child.max_rss_kb / 1024.0, 1),
                          "vehicle_max_lag_s": _max_lag(child.log_path)
                          if child.role == "vehicle" else None})

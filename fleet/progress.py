@@ -92,8 +92,11 @@ def result_table(scenario: Scenario, report: dict | None, processes: Sequence[di
         for rule in sitl.get("safety", []):
             lines.append(f"SAFETY: {rule}")
     if processes:
-        lines.append(f"{'process':<14} {'rc':>4} {'CPU s':>7} {'RSS MB':>7} {'lag s':>6}")
+        lines.append(f"{'process':<14} {'rc':>4} {'ended t s':>9} {'CPU s':>7} {'RSS MB':>7} "
+                     f"{'lag s':>6}")
         for p in processes:
-            lines.append(f"{p['name']:<14} {_fmt(p['returncode'], 'd'):>4} {p['cpu_s']:7.2f} "
-                         f"{p['max_rss_mb']:7.1f} {_fmt(p['vehicle_max_lag_s'], '.2f'):>6}")
+            ended = "stopped" if p.get("stopped_by_launcher") else _fmt(p.get("ended_sim_s"), ".1f")
+            lines.append(f"{p['name']:<14} {_fmt(p['returncode'], 'd'):>4} {ended:>9} "
+                         f"{p['cpu_s']:7.2f} {p['max_rss_mb']:7.1f} "
+                         f"{_fmt(p['vehicle_max_lag_s'], '.2f'):>6}")
     return "\n".join(lines)
