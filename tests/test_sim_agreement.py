@@ -24,10 +24,10 @@ SPEEDUP = 20.0
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "measured 2026-12-14 on reference-2uav seed 1: in-process 211.8 s, SITL 348.8 s at x20 and "
-    "330.2 s at x10 (the UAVs' own zenoh visit reports agree with the recorder to 0.2 s): the "
-    "onboard service flies much less of the patrol than the in-process navigator (UAV 1: "
-    "1.1 km vs 4 km at x20) - an onboard (issue 5) gap, not a recording one"))
+    "flaky through the onboard service (issue 5), not the recording: 2026-12-14, reference-2uav "
+    "seed 1 at x20, in-process 211.8 s; 8 SITL runs 218.8, 226.2, 247.5, 256.2, 267.0, 279.2 "
+    "(pass) and 322.2, 362.5 (fail: a UAV entered a building / flew into shadow and stopped "
+    "patrolling); the recorder agrees with the UAVs' own zenoh visit reports to 0.2 s"))
 def test_sitl_max_revisit_agrees_with_the_in_process_simulator(tmp_path):
     config = sim_config(None, out=tmp_path / "sitl", speedup=SPEEDUP, plots=False)
     config = replace(config, progress_stream=io.StringIO(), show_progress=False)
