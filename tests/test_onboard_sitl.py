@@ -23,6 +23,9 @@ from tests.onboard_helpers import (SCENARIO, ZENOH, Run, free_udp_port, read_tlo
 
 SPEEDUP = 8.0
 GUID_TIMEOUT_S = 3.0        # the emulator's default
+# Lost link: 3 s of vehicle time, but at least 1 s of wall time (config defaults).
+LINK_TIMEOUT_S = max(3.0, 1.0 * SPEEDUP)
+STOP_WALL_S = LINK_TIMEOUT_S / SPEEDUP + 1.0
 
 
 class NotifyListener:
@@ -114,7 +117,7 @@ def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path
         # Link loss: the autopilot falls silent for longer than 3 s of vehicle time; the
         # service notices, keeps trying, and resumes from the vehicle's state when it is back.
         vehicle.signal(signal.SIGSTOP)
-        time.sleep(5.0 / SPEEDUP + 0.6)
+        time.sleep(STOP_WALL_S)
         vehicle.signal(signal.SIGCONT)
         service.wait_event("link_lost", 20)
         service.wait_event("resume_in_flight", 30)
@@ -174,7 +177,7 @@ def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path
     t_stop = max(v.end_s for vs in recorded.visits.values() for v in vs)
     tol = 1.0
     # Around the link loss the service saw nothing: there a visit need only overlap.
-    blind = (lost_s - 3.0 - tol, lost_s + 6.0 / SPEEDUP * SPEEDUP + 10.0)
+    blind = (lost_s - LINK_TIMEOUT_S - tol, lost_s + STOP_WALL_S * SPEEDUP + 5.0)
 
     def in_blind(v) -> bool:
         return v.start_s <= blind[1] and v.end_s >= blind[0]

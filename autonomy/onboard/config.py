@@ -34,6 +34,7 @@ class MavlinkSettings:
     heartbeat_hz: float = 1.0            # own HEARTBEAT (wall time: the autopilot's failsafe)
     telemetry_hz: float = 10.0           # requested position / attitude rate (vehicle time)
     link_timeout_s: float = 3.0          # no autopilot HEARTBEAT this long (vehicle time): lost
+    link_timeout_wall_s: float = 1.0     # ... but never less than this much wall time
     command_timeout_s: float = 0.5       # wall seconds to wait for a COMMAND_ACK (as MAVSDK)
     command_retries: int = 3             # resends after the first try (as MAVSDK)
     reconnect_period_s: float = 1.0      # wall seconds between reopen attempts while lost
@@ -216,6 +217,8 @@ def load_config(path: str | Path, *, uav_id: int, mavlink_url: str,
         telemetry_hz=r.number(m, "telemetry_hz", "mavlink", d.telemetry_hz, lo=1, hi=100),
         link_timeout_s=r.number(m, "link_timeout_s", "mavlink", d.link_timeout_s, lo=0.5,
                                 hi=60),
+        link_timeout_wall_s=r.number(m, "link_timeout_wall_s", "mavlink",
+                                     d.link_timeout_wall_s, lo=0.0, hi=60),
         command_timeout_s=r.number(m, "command_timeout_s", "mavlink", d.command_timeout_s,
                                    lo=0.05, hi=30),
         command_retries=r.number(m, "command_retries", "mavlink", d.command_retries, lo=0,

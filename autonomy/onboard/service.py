@@ -129,6 +129,11 @@ class Service:
         self.world = World.from_scenario(scenario)
         self.radius_m = self.spec.footprint_radius_m
         self.sample_period_s = 1.0 / config.mavlink.telemetry_hz
+        # Vehicle seconds of autopilot silence that make a lost link, never less than the
+        # wall-time floor: at a SITL speed-up of K, a loaded machine's scheduling hiccup of
+        # 0.2 s of wall time is 0.2 K s of vehicle time, and not a lost link.
+        self.link_timeout_s = max(config.mavlink.link_timeout_s,
+                                  config.mavlink.link_timeout_wall_s * config.speedup)
         self.merge_gap_s = 1.5 * self.sample_period_s * 2.0
         rng = np.random.default_rng([config.seed, config.uav_id])
         self.navigator = Navigator(self.spec.id, self.world, self.model, self.radius_m,
@@ -224,8 +229,7 @@ class Service:
         for msg in self.link.poll():
             self._handle(msg)
         t = self.now_s()
-        if self.heartbeat is not None and t - self.last_heartbeat_s > \
-                self.config.mavlink.link_timeout_s:
+        if self.heartbeat is not None and t - self.last_heartbeat_s > self.link_timeout_s:
             raise LinkLost()
 
     def _cmd_kw(self) -> dict:
@@ -259,7 +263,7 @@ class Service:
         last_reopen = self.wall_s()
         self.heartbeat = None
         while self.heartbeat is None or self.now_s() - self.last_heartbeat_s > \
-                self.config.mavlink.link_timeout_s:
+                self.link_timeout_s:
             self._check_stop()
             for msg in self.link.poll():
                 self._handle(msg)
@@ -289,7 +293,11 @@ class Service:
                           10.0, "position"):
             return False
         self._update_reported(self.now_s())
-        airborne = self.reported.up_m > AIRBORNE_M
+        # The autopilot's landed state (EXTENDED_SYS_STATE) when it has sent one: a real
+        # barometer's relative altitude wanders by a metre on the ground.
+        self._wait(lambda: self.on_ground is not None, 2.0, "landed state")
+        airborne = (not self.on_ground) if self.on_ground is not None \
+            else self.reported.up_m > AIRBORNE_M
         result = self.link.set_mode(FlightMode.GUIDED, **kw)
         self.log.info("command", name="guided", result=result.name)
         if result is not Result.ACCEPTED:
@@ -567,35 +575,50 @@ class Service:
             self.watchdog.beat("planner")
             time.sleep(max(0.002, period_s / self.config.speedup))
 
-    def _survey_near(self, rep: Reported) -> bool:
-        """The NN is about to be surveyed: the next update will decide (and take long)."""
-        nn = self.navigator.state.nn
-        target = self.bus.target_states().get(nn) if nn is not None else None
-        return target is not None and math.hypot(target.east_m - rep.east_m,
-                                                 target.north_m - rep.north_m) \
-            < 1.5 * self.radius_m
+    def _decides_now(self, last: dict[int, float], t_nav: float) -> bool:
+        """Will this update run a decision (all candidates' plans)? DECIDE, a FALLBACK retry
+        that is due, or a PURSUE whose NN has just been surveyed."""
+        st = self.navigator.state
+        if st.mode is Mode.DECIDE:
+            return True
+        if st.mode is Mode.FALLBACK:
+            return t_nav >= st.retry_at_s
+        if st.mode is Mode.PURSUE and st.nn is not None:
+            seen = last.get(st.nn)
+            return st.plan is None or (seen is not None and seen >= st.chosen_at_s)
+        return False
 
     def _plan_once(self) -> None:
         with self._lock:
             rep, cmd = self.reported, self.command
         if rep is None or self.bus is None:
             return
-        st = self.navigator.state
-        deciding = st.mode in (Mode.DECIDE, Mode.FALLBACK) or st.plan is None \
-            or self._survey_near(rep)
-        lead = self._lead_s(deciding)
-        # Never back in time: a plan made for t_nav must not be judged at an earlier time.
-        t_nav = max(self.now_s() + lead, self._last_t_nav)
-        self._last_t_nav = t_nav
-        dt = max(0.0, t_nav - rep.t_s)
-        x, y, h = move(rep.east_m, rep.north_m, rep.heading_rad, cmd.speed_m_s,
-                       cmd.yaw_rate_rad_s, dt)
-        own = VehicleState(t_s=t_nav, east_m=x, north_m=y, up_m=self.config.altitude_m,
-                           heading_rad=h, speed_m_s=cmd.speed_m_s,
-                           yaw_rate_rad_s=cmd.yaw_rate_rad_s)
         ledger = self.bus.ledger
         last = {tid: end for tid in ledger.target_ids
                 if (end := ledger.last_visit_end_s(tid)) is not None}
+        now = self.now_s()
+        deciding = self._decides_now(last, max(now + self._lead_s(True), self._last_t_nav))
+        lead = self._lead_s(deciding)
+        # Never back in time: a plan made for t_nav must not be judged at an earlier time.
+        t_nav = max(now + lead, self._last_t_nav)
+        self._last_t_nav = t_nav
+        st = self.navigator.state
+        if deciding:
+            # Hover while deciding: the start the plans are made from is then where the
+            # vehicle really is when they take over, however long the decision takes.
+            hold = Guidance(now, None, UnicycleCommand(), st.mode, st.nn, self.navigator.claim,
+                            t_nav)
+            with self._lock:
+                self.guidance, self.pending = hold, None
+            own = VehicleState(t_s=t_nav, east_m=rep.east_m, north_m=rep.north_m,
+                               up_m=self.config.altitude_m, heading_rad=rep.heading_rad)
+        else:
+            dt = max(0.0, t_nav - rep.t_s)
+            x, y, h = move(rep.east_m, rep.north_m, rep.heading_rad, cmd.speed_m_s,
+                           cmd.yaw_rate_rad_s, dt)
+            own = VehicleState(t_s=t_nav, east_m=x, north_m=y, up_m=self.config.altitude_m,
+                               heading_rad=h, speed_m_s=cmd.speed_m_s,
+                               yaw_rate_rad_s=cmd.yaw_rate_rad_s)
         targets = self._targets(t_nav)
         began = self.wall_s()
         out = self.navigator.update(t_nav, own, FleetView(self._peers(t_nav), last), targets)
