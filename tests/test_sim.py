@@ -409,6 +409,20 @@ def test_cli_errors_are_one_line(tmp_path):
     assert (busy / "notes.txt").read_text() == "mine"
 
 
+def test_record_cli_errors_are_one_line(tmp_path, city_file):
+    zcfg = REPO / "fleet" / "data" / "sitl-peer.json5"
+    base = ["--scenario", str(city_file), "--out", str(tmp_path / "r"), "--zenoh-config",
+            str(zcfg)]
+    for extra, needle in ((["--gcs", "udpout:127.0.0.1:5"], "udpin:HOST:PORT"),
+                          (["--gcs", "udpin:127.0.0.1:5", "--dt", "0.7"], "--dt"),
+                          (["--gcs", "udpin:127.0.0.1:5", "--fleet", "a/b"], "--fleet")):
+        p = subprocess.run([sys.executable, "-m", "fleet.cli", "record", *base, *extra],
+                           capture_output=True, text=True, timeout=60)
+        err = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(err) == 1 and needle in err[0], p.stderr
+    assert not (tmp_path / "r").exists()
+
+
 def test_free_ports_are_bindable():
     for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
         port = free_port(kind)
