@@ -178,6 +178,7 @@ class Service:
         self.nav_updates = 0
         self._last_t_nav = -math.inf
         self._published_claim: int | None = None
+        self._trajectories: dict[int, tuple[object, Trajectory]] = {}
 
     # ------------------------------------------------------------------ helpers
     def _check_stop(self) -> None:
@@ -472,10 +473,29 @@ class Service:
     def _targets(self, t: float) -> list[TargetView]:
         out = []
         for tid, ts in sorted(self.bus.target_states().items()):
-            tr = trajectory_of(ts)
+            cached = self._trajectories.get(tid)
+            if cached is None or cached[0] is not ts:
+                cached = (ts, trajectory_of(ts))
+                self._trajectories[tid] = cached   # one writer per thread key: a plain swap
+            tr = cached[1]
             x, y = tr.position(t)
             out.append(TargetView(tid, x, y, tr))
         return out
+
+    def warm_up(self) -> None:
+        """Build the world's and the planner's lazy tables now, before flying: the first
+        decision would otherwise hold the interpreter for a second or more while the control
+        loop waits."""
+        began = self.wall_s()
+        t = max(0.0, self.now_s())
+        grid = getattr(self.navigator.check, "grid", None)
+        if callable(grid):
+            grid(t)
+        spec = self.spec.start
+        self.world.camera_los(np.array([[spec.east_m, spec.north_m]] * 8),
+                              np.array([[spec.east_m + 1.0, spec.north_m]] * 8))
+        self.world.sunlit_at(spec.east_m, spec.north_m, self.config.altitude_m, t)
+        self.log.info("warm_up", took_wall_s=self.wall_s() - began)
 
     def _log_partition(self, t: float) -> None:
         rep = self.reported
@@ -687,6 +707,7 @@ class Service:
                 self.log.info("bus_open", fleet=z.fleet, session=bus.session_id)
                 bus.sync()
                 self.restore()
+                self.warm_up()
                 try:
                     why = self._phases()
                 except Stop:
