@@ -38,7 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar="POLICY",
                         help=f"target-choice policies (default: all of {', '.join(POLICIES)})")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
-                        help="worker processes (default: 2, or 1 on a 1-core machine)")
+                        help="worker processes (default: 2, or 1 on a 1-core machine; "
+                             "never more than the machine's cores)")
     parser.add_argument("--dt", type=float, default=0.25, metavar="SECONDS",
                         help="simulation time step (default 0.25 s)")
     parser.add_argument("--json", action="store_true",
@@ -54,8 +55,10 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--dt must be in (0, 1] seconds, got {args.dt}")
     seeds = tuple(range(args.first_seed, args.first_seed + args.seeds))
     policies = tuple(dict.fromkeys(args.policies))
+    # More processes than cores only adds contention (and inflates the plan times).
+    workers = min(args.workers, os.cpu_count() or 1)
     return main(EvaluateConfig(tuple(Path(p) for p in args.scenarios), seeds, policies,
-                               args.workers, args.json, args.dt))
+                               workers, args.json, args.dt))
 
 
 def main(config: EvaluateConfig) -> int:
