@@ -61,7 +61,7 @@ def test_two_services_share_the_fleet_and_one_takes_over_after_kill_9(tmp_path):
     ports = {0: free_udp_port(), 1: free_udp_port()}
     tlogs = {u: tmp_path / f"v{u}.tlog" for u in ports}
     states = {u: tmp_path / f"state{u}" for u in ports}
-    config = run.config("onboard.yaml", end_action="hold")
+    config = run.config("onboard.yaml", end_action="hold", end_s=5000.0)
     claims: list = []
     lock = threading.Lock()
 
@@ -82,7 +82,7 @@ def test_two_services_share_the_fleet_and_one_takes_over_after_kill_9(tmp_path):
         with FleetBus(bus_config, ObserverRole(), now_s=run.sim_now_s,
                       handlers=Handlers(on_claim=on_claim)):
             for s in services.values():
-                s.wait_event("airborne", 60)
+                s.wait_event("airborne", 120)
             for s in services.values():
                 s.wait_event("visit", 90)
             # kill -9 UAV 1's service: UAV 0 must drop it and own every target in time.

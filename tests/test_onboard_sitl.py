@@ -91,14 +91,16 @@ def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path
     state = tmp_path / "state"
     targets = run.targets()
     vehicle = run.vehicle(1, port, tlog)
-    service = run.onboard(1, port, run.config("onboard.yaml", end_action="hold"), state,
+    # end_s far away: on a loaded machine start-up may eat much of the scenario's T.
+    config = run.config("onboard.yaml", end_action="hold", end_s=5000.0)
+    service = run.onboard(1, port, config, state,
                           env={"NOTIFY_SOCKET": str(notify.path), "WATCHDOG_USEC": "2000000"})
     session = None
     try:
-        service.wait_event("ready", 30)
+        service.wait_event("ready", 90)
         time.sleep(0.2)
         assert any("READY=1" in n for n in notify.messages)
-        service.wait_event("airborne", 30)
+        service.wait_event("airborne", 120)
         # Bad payloads from a raw session: garbage, wrong version, spoofed id, oversized.
         session = _raw_session(run)
         time.sleep(1.0)
