@@ -189,14 +189,20 @@ def initial_state(spec: UavSpec, altitude_m: float) -> VehicleState:
 
 
 def coverage_matrix(world: World, uav_xy: np.ndarray, target_xy: np.ndarray,
-                    radius_m: np.ndarray) -> np.ndarray:
+                    radius_m: np.ndarray, uav_up_m: np.ndarray | None = None) -> np.ndarray:
     """(U, N) Definition 1: within R horizontally, and camera LoS (tested only where in range,
-    the expensive part)."""
+    the expensive part). LoS is from the flight altitude z unless `uav_up_m` gives UAV
+    heights that differ from it (a UAV sinking on an empty battery)."""
     d = np.linalg.norm(uav_xy[:, None, :] - target_xy[None, :, :], axis=-1)
     near = d <= radius_m[:, None]
     if near.any():
         ui, tj = np.nonzero(near)
-        near[ui, tj] = world.camera_los(uav_xy[ui], target_xy[tj])
+        if uav_up_m is None or np.all(uav_up_m == world.altitude_m):
+            near[ui, tj] = world.camera_los(uav_xy[ui], target_xy[tj])
+        else:
+            air = np.column_stack([uav_xy[ui], uav_up_m[ui]])
+            ground = np.column_stack([target_xy[tj], np.zeros(len(tj))])
+            near[ui, tj] = world.los(air, ground)
     return near
 
 
@@ -249,8 +255,8 @@ def simulate(scenario: Scenario, pilot_factory: PilotFactory, *, seed: int,
         hist[k] = [[s.east_m, s.north_m, s.up_m, s.speed_m_s, s.power_w, s.solar_w,
                     float(s.sunlit), s.energy_j] for s in states]
         uav_xy = hist[k, :, :2]
-        cov = coverage_matrix(world, uav_xy, target_xy[k], radius) if n_tgt else \
-            np.zeros((n_uav, 0), dtype=bool)
+        cov = (coverage_matrix(world, uav_xy, target_xy[k], radius, hist[k, :, 2]) if n_tgt
+               else np.zeros((n_uav, 0), dtype=bool))
         coverage[k] = cov.any(axis=0)
         for j in np.flatnonzero(coverage[k]):
             last_visit[j] = t_s

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from autonomy.coverage import Visit, merge_visits, revisit_time
-from autonomy.mission import MERGE_GAP_FACTOR, report_dict, simulate
+from autonomy.mission import MERGE_GAP_FACTOR, coverage_matrix, report_dict, simulate
 from autonomy.rundir import (RunWriter, read_csv, read_events, read_visits, target_track_path,
                              uav_track_path)
 from autonomy.scenario import Pose
@@ -168,3 +168,16 @@ def test_policy_override_reaches_the_pilots():
 
     result = simulate(small_city(duration_s=10.0), factory, seed=0, policy="max_gamma")
     assert result.policy == "max_gamma" and seen == ["max_gamma", "max_gamma"]
+
+
+def test_coverage_needs_range_and_line_of_sight_from_the_actual_height():
+    # Over the east edge of the 40 m 'low' block (x 300..380), a target 30 m east on the
+    # ground: seen from z = 65 m (the sight line clears the roof edge at 43 m), hidden from a
+    # UAV that has sunk to 45 m (the line meets the edge at 30 m), out of range at 60 m.
+    world = World.from_scenario(small_city())
+    uav = np.array([[370.0, 340.0]])
+    target = np.array([[400.0, 340.0], [430.0, 340.0]])
+    radius = np.array([50.0])
+    assert coverage_matrix(world, uav, target, radius).tolist() == [[True, False]]
+    assert coverage_matrix(world, uav, target, radius, np.array([65.0])).tolist() == [[True, False]]
+    assert coverage_matrix(world, uav, target, radius, np.array([45.0])).tolist() == [[False, False]]
