@@ -182,8 +182,8 @@ def plot_panels(run_dir: Path, scenario: Scenario, world: World,
 
 def plot_revisit(run_dir: Path, scenario: Scenario, report: dict | None = None,
                  out: Path | None = None) -> Path:
-    """Fig. 8f: per target, time since its last visit (the linear uncertainty gamma with
-    sigma = 0) over the mission, coverage stretches shaded, and tau_j of eq. 12."""
+    """Fig. 8f: per target, time since its last visit (the paper's linear uncertainty gamma
+    with sigma = 0) over the mission, coverage stretches shaded, and tau_j of eq. 12."""
     run_dir = Path(run_dir)
     if report is None and (run_dir / REPORT_FILE).exists():
         report = json.loads((run_dir / REPORT_FILE).read_text())
@@ -225,8 +225,13 @@ def plot_revisit(run_dir: Path, scenario: Scenario, report: dict | None = None,
         ax.grid(alpha=0.3)
     axes[-1][0].set_xlabel("mission time (s)")
     axes[-1][0].set_xlim(0, scenario.duration_s)
-    title = ("time since last visit (= linear uncertainty, sigma = 0); bars: visits, coloured by "
-             "UAV; dashed: revisit time")
+    planner = scenario.planner
+    if planner.uncertainty == "linear" and planner.sigma_s == 0.0:
+        what = "time since last visit (= the uncertainty gamma: linear, sigma = 0)"
+    else:
+        what = (f"time since last visit (the planner's gamma is {planner.uncertainty} with "
+                f"sigma = {planner.sigma_s:g} s)")
+    title = f"{what}; bars: visits, coloured by UAV; dashed: revisit time"
     if report:
         title = (f"max revisit {report['max_revisit_s']:.1f} s (eq. 12), mean "
                  f"{report['mean_revisit_s']:.1f} s; " + title)
