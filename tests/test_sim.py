@@ -423,6 +423,24 @@ def test_record_cli_errors_are_one_line(tmp_path, city_file):
     assert not (tmp_path / "r").exists()
 
 
+def test_progress_prints_a_line_per_tenth_of_the_mission_off_a_terminal():
+    import io
+    from fleet.progress import FleetProgress
+    scenario = small_city(duration_s=100.0)
+    stream = io.StringIO()
+    progress = FleetProgress(scenario, stream)
+    for k in range(401):
+        t = k * 0.25
+        progress.update({"t_s": t, "duration_s": 100.0, "visits": k // 50,
+                         "max_revisit_s": t, "battery_pct": [100 - t / 10, 99.0], "uavs": [0, 1]})
+    progress.close()
+    lines = stream.getvalue().splitlines()
+    assert len(lines) == 11
+    times = [float(ln.split("t=")[1].split("/")[0]) for ln in lines]
+    assert times == sorted(times) and times[0] == 0.0 and times[-1] == 100.0
+    assert "U0:90%" in lines[-1] and "U1:99%" in lines[-1] and "visits   8" in lines[-1]
+
+
 def test_free_ports_are_bindable():
     for kind in (socket.SOCK_STREAM, socket.SOCK_DGRAM):
         port = free_port(kind)
