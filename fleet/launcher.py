@@ -131,11 +131,27 @@ def prepare_out_dir(out_dir: Path) -> None:
         raise UserError(f"{out_dir}: cannot create the run directory: {exc.strerror}") from exc
 
 
-def write_zenoh_config(base: Path, path: Path, listen: list[str], connect: list[str]) -> Path:
+def load_peer_config(base: Path):
+    """The base zenoh configuration, which must be peer mode: the run's processes find each
+    other through the recorder's listener."""
     import zenoh
 
     try:
         config = zenoh.Config.from_file(str(base))
+    except zenoh.ZError as exc:
+        raise UserError(f"{base}: not a valid zenoh configuration: {exc}") from None
+    mode = json.loads(config.get_json("mode"))
+    if mode != "peer":
+        raise UserError(f"{base}: zenoh mode {mode!r}: `sunpatrol sim` needs a peer-mode "
+                        f"configuration (e.g. deploy/zenoh/sitl-peer.json5)")
+    return config
+
+
+def write_zenoh_config(base: Path, path: Path, listen: list[str], connect: list[str]) -> Path:
+    import zenoh
+
+    config = load_peer_config(base)
+    try:
         config.insert_json5("listen/endpoints", json.dumps(listen))
         config.insert_json5("connect/endpoints", json.dumps(connect))
     except zenoh.ZError as exc:
@@ -208,6 +224,7 @@ class Launcher:
 
     def _prepare(self) -> dict:
         c = self.config
+        load_peer_config(c.zenoh_config_file)      # before anything is written
         prepare_out_dir(self.out)
         # scenario.json first: from now on the directory is a run directory (autonomy.rundir).
         write_json_atomic(self.out / SCENARIO_FILE, scenario_to_dict(c.scenario))

@@ -407,6 +407,10 @@ def test_cli_errors_are_one_line(tmp_path):
     rc, err = run("--out", str(busy))
     assert rc == 2 and len(err) == 1 and "not a run directory" in err[0]
     assert (busy / "notes.txt").read_text() == "mine"
+    rc, err = run("--zenoh-config", str(REPO / "deploy" / "zenoh" / "router-client.json5"),
+                  "--out", str(tmp_path / "c"))
+    assert rc == 2 and len(err) == 1 and "peer-mode" in err[0]
+    assert not (tmp_path / "c").exists()
 
 
 def test_record_cli_errors_are_one_line(tmp_path, city_file):
