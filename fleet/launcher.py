@@ -407,14 +407,13 @@ class Launcher:
         self.stop_children(("recorder",))
 
     def orphans(self) -> list[str]:
+        """Children whose process group still has a live (not zombie) member; killed."""
         left = []
+        groups = _live_process_groups()
         for child in self.children:
-            try:
-                os.killpg(child.pid, 0)
-            except (ProcessLookupError, PermissionError):
-                continue
-            left.append(child.name)
-            _killpg(child.pid, signal.SIGKILL)
+            if child.pid in groups:
+                left.append(child.name)
+                _killpg(child.pid, signal.SIGKILL)
         return left
 
     def run(self, progress: FleetProgress | None) -> int:
@@ -493,6 +492,27 @@ def _killpg(pgid: int, sig: int) -> None:
         os.killpg(pgid, sig)
     except (ProcessLookupError, PermissionError):
         pass
+
+
+def _live_process_groups() -> set[int]:
+    """Process-group ids with at least one running member. Zombies do not count: a killed
+    grandchild waits for whoever adopted it to reap it, which is not ours to do."""
+    groups = set()
+    try:
+        entries = os.listdir("/proc")
+    except OSError:
+        return groups
+    for name in entries:
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat", "rb") as fh:
+                fields = fh.read().rsplit(b")", 1)[1].split()
+        except OSError:
+            continue
+        if fields[0] != b"Z":
+            groups.add(int(fields[2]))
+    return groups
 
 
 def _signal_name(signum: int) -> str:
