@@ -605,7 +605,12 @@ class Service:
             return t_nav >= st.retry_at_s
         if st.mode is Mode.PURSUE and st.nn is not None:
             seen = last.get(st.nn)
-            return st.plan is None or (seen is not None and seen >= st.chosen_at_s)
+            if st.plan is None or (seen is not None and seen >= st.chosen_at_s):
+                return True
+            # A smaller id claims our NN too: the navigator will give it up and choose again.
+            alive = self.bus.alive_uavs()
+            return any(c.target_id == st.nn and uid < self.config.uav_id and uid in alive
+                       for uid, c in self.bus.claims().items())
         return False
 
     def _plan_once(self) -> None:
@@ -626,8 +631,8 @@ class Service:
         if deciding:
             # Hover while deciding: the start the plans are made from is then where the
             # vehicle really is when they take over, however long the decision takes.
-            hold = Guidance(now, None, UnicycleCommand(), st.mode, st.nn, self.navigator.claim,
-                            t_nav)
+            # No claim while choosing: the old NN is surveyed or yielded.
+            hold = Guidance(now, None, UnicycleCommand(), st.mode, st.nn, None, None)
             with self._lock:
                 self.guidance, self.pending = hold, None
             own = VehicleState(t_s=t_nav, east_m=rep.east_m, north_m=rep.north_m,
