@@ -9,7 +9,7 @@ Relative paths in the file (scenario, zenoh config) are relative to the file's d
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 from typing import Any, Mapping
@@ -269,6 +269,3 @@ def load_config(path: str | Path, *, uav_id: int, mavlink_url: str,
                          control=ctl, mission=mission, epoch_unix_s=epoch_unix_s,
                          speedup=speedup, seed=seed, config_file=name)
 
-
-def with_overrides(config: OnboardConfig, **changes: Any) -> OnboardConfig:
-    return replace(config, **changes)
