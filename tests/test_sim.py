@@ -137,10 +137,11 @@ def communicate_watching(proc: subprocess.Popen, timeout_s: float) -> tuple[str,
 
 def test_embedded_files_are_the_repository_ones():
     data = REPO / "fleet" / "data"
-    assert (data / "reference-2uav.yaml").read_bytes() == \
-        (REPO / "config" / "scenarios" / "reference-2uav.yaml").read_bytes()
-    assert (data / "sitl-peer.json5").read_bytes() == \
-        (REPO / "config" / "zenoh" / "sitl-peer.json5").read_bytes()
+    for copy, original in ((data / "reference-2uav.yaml",
+                            REPO / "config" / "scenarios" / "reference-2uav.yaml"),
+                           (data / "sitl-peer.json5", REPO / "config" / "zenoh" / "sitl-peer.json5")):
+        assert copy.read_bytes() == original.read_bytes(), \
+            f"package data out of date: cp {original.relative_to(REPO)} {copy.relative_to(REPO)}"
     from fleet.cli_sim import EMBEDDED_SCENARIO, embedded_file
     assert load_scenario(embedded_file(EMBEDDED_SCENARIO)).name == "reference-2uav"
 
