@@ -212,6 +212,7 @@ class Launcher:
         self._notify: NotifyListener | None = None
         self.timeline: dict[str, float] = {"launch": time.time()}
         self.ports: dict = {}
+        self.onboard_ready: set[str] = set()   # services that sent READY=1 (sd_notify)
 
     # ------------------------------------------------------------ setup
 
@@ -372,7 +373,10 @@ class Launcher:
         if self._notify is None:
             return
         recorder = next((c for c in self.children if c.role == "recorder"), None)
+        onboard = {c.pid: c.name for c in self.children if c.role == "onboard"}
         for pid, fields in self._notify.receive():
+            if pid in onboard and fields.get("READY") == "1":
+                self.onboard_ready.add(onboard[pid])
             if recorder is not None and pid == recorder.pid:
                 if fields.get("READY") == "1":
                     self.recorder_ready = True
@@ -430,7 +434,8 @@ class Launcher:
             ended = self._reap()
             self._check(ended)
             if progress is not None and self.status:
-                progress.update(self.status)
+                progress.update({**self.status, "services_ready": len(self.onboard_ready),
+                                 "services": len(c.scenario.uavs)})
             if recorder.returncode is not None:
                 self.timeline["recorder_done"] = time.time()
                 return 0
@@ -465,6 +470,8 @@ class Launcher:
         for child in self.children:
             rows.append({"name": child.name, "role": child.role, "pid": child.pid,
                          "returncode": child.returncode, "cpu_s": round(child.cpu_s, 3),
+                         "sent_ready": (child.name in self.onboard_ready
+                                        if child.role == "onboard" else None),
                          "ended_sim_s": None if child.ended_sim_s is None
                          else round(child.ended_sim_s, 2), "stopped_by_launcher": child.signalled,
                          "max_rss_mb": round(child.max_rss_kb / 1024.0, 1),

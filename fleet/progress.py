@@ -17,8 +17,10 @@ def status_line(status: dict) -> str:
     t, T = status.get("t_s", 0.0), status.get("duration_s", 0.0)
     battery = " ".join(f"U{u}:{b:.0f}%" for u, b in zip(status.get("uavs", ()),
                                                          status.get("battery_pct", ())))
+    ready = (f"  services ready {status['services_ready']}/{status['services']}"
+             if "services" in status and status["services_ready"] < status["services"] else "")
     return (f"t={t:5.0f}/{T:.0f} s  visits {status.get('visits', 0):3d}  max revisit "
-            f"{status.get('max_revisit_s', 0.0):5.0f} s  battery {battery}")
+            f"{status.get('max_revisit_s', 0.0):5.0f} s  battery {battery}{ready}")
 
 
 class FleetProgress:
