@@ -20,8 +20,10 @@ from autonomy.geojson import LocalProjection, import_buildings, parse_height_m
 from autonomy.scenario import GeoOrigin
 from autonomy.scenario_load import scenario_from_dict
 
-SAMPLE = Path("/work/shared/data/osm/broadway-nyc.geojson")
 REPO_SAMPLE = Path(__file__).resolve().parents[1] / "config" / "data" / "broadway-nyc.geojson"
+# The team's shared copy beside the checkout (CI lays it there too); the repo's copy always exists.
+SHARED_SAMPLE = Path(__file__).resolve().parents[2] / "shared" / "data" / "osm" / "broadway-nyc.geojson"
+SAMPLE = SHARED_SAMPLE if SHARED_SAMPLE.is_file() else REPO_SAMPLE
 NYC = GeoOrigin(40.73815, -73.98997)
 
 

@@ -54,9 +54,10 @@ def grid_city(side_m: float, rng: np.random.Generator, *, blocks: int = 10) -> W
 
 def find_broadway() -> Path | None:
     repo = Path(autonomy.__file__).resolve().parent.parent
-    for shared in (repo.parent / "shared", Path("/work/shared")):
-        if (shared / BROADWAY_NAME).is_file():
-            return shared / BROADWAY_NAME
+    for candidate in (repo / "config" / "data" / BROADWAY_NAME.name,
+                      repo.parent / "shared" / BROADWAY_NAME):
+        if candidate.is_file():
+            return candidate
     return None
 
 
