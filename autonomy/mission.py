@@ -479,5 +479,7 @@ class NavigatorPilots:
         from autonomy.plan_grid import GridMotionCheck
 
         if self._world is not world:
-            self._world, self._check = world, GridMotionCheck(world)
+            self._world = world
+            self._check = GridMotionCheck(world,
+                                          shadow_margin_m=scenario.planner.shadow_margin_m)
         return NavigatorPilot(scenario, world, trajectories, index, rng, self._check)

@@ -167,7 +167,8 @@ class Navigator:
         self.settings = settings
         self.rng = rng
         self.config = config
-        self.check = motion_check if motion_check is not None else GridMotionCheck(world)
+        self.check = (motion_check if motion_check is not None
+                      else GridMotionCheck(world, shadow_margin_m=settings.shadow_margin_m))
         self._exact = WorldMotionCheck(world)
         # shadow_rule energy_margin: plans may cross shadow when the battery allows it.
         self.margin_rule = settings.shadow_rule == "energy_margin"

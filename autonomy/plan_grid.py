@@ -61,9 +61,10 @@ class GridMotionCheck:
     """A `autonomy.rrt.MotionCheck` backed by conservative grids of one world (see module)."""
 
     def __init__(self, world, cell_m: float = 1.0, spacing_m: float = 1.0, *,
-                 shadows: bool = True) -> None:
+                 shadows: bool = True, shadow_margin_m: float = 0.0) -> None:
         """`shadows=False`: buildings and D only (for plans that may cross shadow when the
-        battery allows, `shadow_rule: energy_margin`)."""
+        battery allows, `shadow_rule: energy_margin`). `shadow_margin_m`: extra clearance
+        from shadows (PlannerSettings.shadow_margin_m), for paths flown by a tracker."""
         if cell_m <= 0 or spacing_m <= 0:
             raise ValueError("cell_m and spacing_m must be positive")
         self.world = world
@@ -71,6 +72,9 @@ class GridMotionCheck:
         self.cell_m = float(cell_m)
         self.spacing_m = float(spacing_m)
         self.margin_m = self.cell_m * math.sqrt(0.5) + 0.5 * self.spacing_m
+        if not (math.isfinite(shadow_margin_m) and shadow_margin_m >= 0.0):
+            raise ValueError("shadow_margin_m must be finite and >= 0")
+        self.shadow_margin_m = float(shadow_margin_m)
         self._grids: dict[object, _Grid] = {}
         self._sun_by_t: dict[float, object] = {}
         self._obstacles_grown = None
@@ -113,7 +117,8 @@ class GridMotionCheck:
         r = self.margin_m
         free = ((gx - r >= a.east_min_m) & (gx + r <= a.east_max_m)
                 & (gy - r >= a.north_min_m) & (gy + r <= a.north_max_m))
-        shade = _grown(self.world.shadows(t_s), self.margin_m) if sun is not None else None
+        shade = (_grown(self.world.shadows(t_s), self.margin_m + self.shadow_margin_m)
+                 if sun is not None else None)
         for geom in (self._obstacles_grown, shade):
             if geom is not None:
                 free &= ~rasterize(geom, a.east_min_m, a.north_min_m, c, nx, ny)

@@ -136,6 +136,8 @@ class PlannerSettings:
     deadline_s: float = 0.5             # wall-clock budget per intercept plan (CPU time)
     goal_bias: float = 0.2              # probability of sampling the target's predicted position
     safety_radius_m: float = 5.0        # clearance kept from buildings taller than z
+    shadow_margin_m: float = 3.0        # clearance kept from shadows when planning (a tracked
+                                        # path deviates from the plan by ~1-2 m)
     uncertainty: str = "linear"         # gamma(t): "linear", "quadratic", "step"
     sigma_s: float = 0.0                # gamma is zero for sigma seconds after a visit
     speed_policy: str = "v_opt"         # "v_opt" (the paper's energy rule) or "v_max"

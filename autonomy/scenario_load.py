@@ -50,6 +50,7 @@ PLANNER_BOUNDS: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "deadline_s": (0.0, 3600.0, True, False),
     "goal_bias": (0.0, 1.0, False, False),
     "safety_radius_m": (0.0, 1000.0, False, False),
+    "shadow_margin_m": (0.0, 1000.0, False, False),
     "sigma_s": (0.0, 86400.0, False, False),
     "d_safe_m": (0.0, 1000.0, False, False),
     "energy_reserve_j": (0.0, 1e9, False, False),

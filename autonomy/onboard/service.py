@@ -622,11 +622,19 @@ class Service:
         last = {tid: end for tid in ledger.target_ids
                 if (end := ledger.last_visit_end_s(tid)) is not None}
         now = self.now_s()
+        # Under surveillance right now (ours, or a peer's visit still being republished):
+        # seen at the decision time, as the in-process simulator's shared view says. Without
+        # this the navigator keeps choosing the target under its own camera (L = 0) and hovers.
+        # (set() of the coverage thread's dict copies its int keys in one C call, under the GIL.)
+        watching = set(self._open_visits) | {
+            tid for tid, end in last.items() if end >= now - 1.5 * VISIT_PUBLISH_PERIOD_S}
+        last.update({tid: now for tid in watching})
         deciding = self._decides_now(last, max(now + self._lead_s(True), self._last_t_nav))
         lead = self._lead_s(deciding)
         # Never back in time: a plan made for t_nav must not be judged at an earlier time.
         t_nav = max(now + lead, self._last_t_nav)
         self._last_t_nav = t_nav
+        last.update({tid: t_nav for tid in watching})
         st = self.navigator.state
         if deciding:
             # Hover while deciding: the start the plans are made from is then where the
