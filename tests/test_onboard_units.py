@@ -334,3 +334,25 @@ def test_garbage_datagrams_are_counted_and_the_link_still_works():
     finally:
         ap.close()
         link.close()
+
+
+def test_records_belong_to_their_missions_epoch(tmp_path):
+    """A reused state directory: a restart with the same epoch resumes, a new epoch (a new
+    mission, whose times mean something else) starts clean and keeps the old lines."""
+    s = MissionStore(tmp_path, 3)
+    assert s.begin_mission(1000.0) is False
+    s.append_visit(1, 10.0, 20.0)
+    s.close()
+    again = MissionStore(tmp_path, 3)
+    assert again.loaded.epoch_unix_s == 1000.0
+    assert again.begin_mission(1000.0) is True
+    assert again.loaded.visits[1][0].end_s == 20.0
+    again.close()
+    fresh = MissionStore(tmp_path, 3)
+    assert fresh.begin_mission(2000.0) is False
+    assert fresh.loaded.visits == {}
+    fresh.append_visit(2, 1.0, 2.0)
+    fresh.close()
+    last = MissionStore(tmp_path, 3).loaded
+    assert last.epoch_unix_s == 2000.0 and set(last.visits) == {2}
+    assert last.records == 1

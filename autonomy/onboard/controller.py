@@ -97,21 +97,34 @@ def setpoint(t_s: float, east_m: float, north_m: float, up_m: float, heading_rad
 
 
 GUARD_SAMPLES = 4
+# The shadow guard applies at mission altitude only (shadows are computed at z; climbing and
+# landing legs are not patrol flight).
+SHADOW_GUARD_BAND_M = 2.0
 
 
 def safe(sp: Setpoint, east_m: float, north_m: float, up_m: float, heading_rad: float,
-         horizon_s: float, world) -> bool:
+         horizon_s: float, world, *, shadow_t_s: float | None = None) -> bool:
     """Does holding this setpoint for `horizon_s` stay out of every building (eq. 7)? The last
     line of defence against a plan or a safe-flight command made for a slightly different
     state than the reported one. Tested on the arc's samples against the true prisms (not
-    the planner's safety margin, which a tracking error may already have put the UAV in)."""
+    the planner's safety margin, which a tracking error may already have put the UAV in).
+    With `shadow_t_s` (the no-margin rule, at mission time t) a sunlit UAV must also stay in
+    sun: a tracker recovering from a back-up turn can swing a few metres off a plan that runs
+    along a shadow's edge (seen in SITL). A UAV already in shadow is never held there."""
     cmd = sp.command
     pts = []
     for k in range(1, GUARD_SAMPLES + 1):
         dt = horizon_s * k / GUARD_SAMPLES
         x, y, _ = move(east_m, north_m, heading_rad, cmd.speed_m_s, cmd.yaw_rate_rad_s, dt)
         pts.append((x, y, up_m + cmd.climb_rate_m_s * dt))
-    return not bool(world.inside_building(np.array(pts)).any())
+    arc = np.array(pts)
+    if world.inside_building(arc).any():
+        return False
+    if shadow_t_s is not None and abs(up_m - world.altitude_m) < SHADOW_GUARD_BAND_M:
+        here = np.array([[east_m, north_m]])
+        if world.sunlit(here, shadow_t_s)[0] and not world.sunlit(arc[:, :2], shadow_t_s).all():
+            return False
+    return True
 
 
 def hover(sp: Setpoint) -> Setpoint:

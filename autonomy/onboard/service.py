@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import faulthandler
 import math
+import statistics
 import signal
 import sys
 import threading
@@ -115,9 +116,11 @@ def trajectory_of(target) -> Trajectory:
 class Service:
     def __init__(self, config: OnboardConfig, *, now_s: Callable[[], float],
                  log: EventLog, notifier: Notifier, stop: threading.Event,
-                 wall_s: Callable[[], float] = time.monotonic) -> None:
+                 wall_s: Callable[[], float] = time.monotonic,
+                 epoch_unix_s: float | None = None) -> None:
         self.config = config
         self.now_s = now_s
+        self.epoch_unix_s = epoch_unix_s     # the mission clock's epoch: keys the stored records
         self.wall_s = wall_s
         self.log = log
         self.notifier = notifier
@@ -128,6 +131,7 @@ class Service:
         self.model = vehicle_model(self.spec)
         self.world = World.from_scenario(scenario)
         self.radius_m = self.spec.footprint_radius_m
+        self._no_margin = scenario.planner.shadow_rule == "no_margin"
         self.sample_period_s = 1.0 / config.mavlink.telemetry_hz
         # Vehicle seconds of autopilot silence that make a lost link, never less than the
         # wall-time floor: at a SITL speed-up of K, a loaded machine's scheduling hiccup of
@@ -383,7 +387,7 @@ class Service:
                                  self.config.control)
         horizon = GUARD_HORIZON_S + GUARD_LATENCY_WALL_S * self.config.speedup
         if not controller.safe(sp, rep.east_m, rep.north_m, rep.up_m, rep.heading_rad, horizon,
-                               self.world):
+                               self.world, shadow_t_s=t if self._no_margin else None):
             sp = controller.hover(sp)
             self.guard_stops += 1
             if self.guard_stops % 50 == 1:
@@ -575,7 +579,12 @@ class Service:
     def _lead_s(self, deciding: bool) -> float:
         c = self.config.control
         recent = self._durations[deciding]
-        worst = max(recent) if recent else (0.7 if deciding else 0.05)
+        # The median, not the worst: decisions are rare (a dozen a mission), so one slow one (the
+        # first, a GC pause, a loaded core) would otherwise set a lead the vehicle spends
+        # hovering at every later decision (15 s each at x20, measured). A decision that
+        # overruns its lead starts its plan that much late: the tracker then trails the plan by
+        # a few metres, and the replan triggers cover worse.
+        worst = statistics.median(recent) if recent else (0.7 if deciding else 0.05)
         lead = LEAD_MARGIN * worst * self.config.speedup
         return min(c.planning_lead_max_s, max(c.planning_lead_min_s if deciding else 0.0,
                                               lead))
@@ -708,6 +717,12 @@ class Service:
                                visit_merge_gap_s=self.merge_gap_s)
         directory = state_dir(cfg.state_dir)
         self.store = MissionStore(directory, cfg.uav_id, self.merge_gap_s)
+        if self.epoch_unix_s is not None:
+            earlier = self.store.loaded
+            if not self.store.begin_mission(self.epoch_unix_s) and earlier.records:
+                # Another mission's clock: its times would mark every target as seen "later".
+                self.log.info("state_from_other_mission", path=str(self.store.path),
+                              records=earlier.records, epoch_unix_s=earlier.epoch_unix_s)
         self.link = MavlinkLink(cfg.mavlink_url, cfg.scenario.origin,
                                 companion_compid=cfg.mavlink.companion_compid,
                                 companion_sysid=cfg.mavlink.companion_sysid,
@@ -814,7 +829,8 @@ def main(config: OnboardConfig) -> int:
     previous = {s: signal.signal(s, lambda *_: stop.set())
                 for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        service = Service(config, now_s=clock.now_s, log=log, notifier=notifier, stop=stop)
+        service = Service(config, now_s=clock.now_s, log=log, notifier=notifier, stop=stop,
+                          epoch_unix_s=epoch)
         return service.run()
     finally:
         for s, handler in previous.items():

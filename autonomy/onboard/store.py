@@ -12,7 +12,12 @@ starts clean.
 Records:
   {"type": "visit", "target_id": j, "start_s": a, "end_s": b}   (a visit, or its growth)
   {"type": "mission", "phase": "...", "t_s": t}                 (started, ended, ...)
+  {"type": "mission", "phase": "epoch", "t_s": 0, "epoch_unix_s": E}  (a mission begins)
 Visits are merged by interval union on load, so repeats of a growing visit are harmless.
+Mission times only mean something on their mission's clock (its epoch): an epoch record with
+another epoch than the one before it starts a new mission, and what came before is not loaded
+(it stays in the file). A service restarted with the same epoch resumes; a new mission, with
+a new epoch, starts clean even in a reused state directory.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ class LoadedState:
     phases: tuple[tuple[str, float], ...] = ()
     records: int = 0
     skipped: int = 0            # corrupt or truncated lines
+    epoch_unix_s: float | None = None   # the mission these records belong to
 
     @property
     def last_phase(self) -> str | None:
@@ -58,6 +64,10 @@ def _parse(raw: bytes) -> dict | None:
     except (UnicodeDecodeError, ValueError):
         return None
     return record if isinstance(record, dict) else None
+
+
+def _finite(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
 
 
 def _visit(record: dict) -> tuple[int, Visit] | None:
@@ -110,6 +120,7 @@ class MissionStore:
         visits: dict[int, list[Visit]] = {}
         phases: list[tuple[str, float]] = []
         records = skipped = 0
+        epoch: float | None = None
         try:
             data = self.path.read_bytes()
         except OSError as exc:
@@ -121,6 +132,12 @@ class MissionStore:
             kind = record.get("type") if record else None
             if kind == "visit" and (v := _visit(record)) is not None:
                 visits.setdefault(v[0], []).append(v[1])
+            elif (kind == "mission" and record.get("phase") == "epoch"
+                  and _finite(record.get("epoch_unix_s"))):
+                if record["epoch_unix_s"] != epoch:
+                    epoch = float(record["epoch_unix_s"])
+                    visits, phases, records = {}, [], 0
+                continue
             elif (kind == "mission" and isinstance(record.get("phase"), str)
                   and isinstance(record.get("t_s"), (int, float))):
                 phases.append((record["phase"], float(record["t_s"])))
@@ -129,7 +146,7 @@ class MissionStore:
                 continue
             records += 1
         return LoadedState({t: tuple(merge_visits(vs, self.merge_gap_s))
-                            for t, vs in visits.items()}, tuple(phases), records, skipped)
+                            for t, vs in visits.items()}, tuple(phases), records, skipped, epoch)
 
     def _write(self, data: bytes) -> None:
         try:
@@ -142,6 +159,17 @@ class MissionStore:
         self._write(_line({"type": "visit", "target_id": int(target_id),
                            "start_s": float(start_s), "end_s": float(end_s)}))
         self.appended += 1
+
+    def begin_mission(self, epoch_unix_s: float) -> bool:
+        """Make `epoch_unix_s` the current mission. True when it already was (a restart that
+        resumes); else records of an earlier mission are set aside and False is returned."""
+        if self.loaded.epoch_unix_s == epoch_unix_s:
+            return True
+        self._write(_line({"type": "mission", "phase": "epoch", "t_s": 0.0,
+                           "epoch_unix_s": float(epoch_unix_s)}))
+        self.appended += 1
+        self.loaded = LoadedState(epoch_unix_s=float(epoch_unix_s))
+        return False
 
     def append_phase(self, phase: str, t_s: float) -> None:
         self._write(_line({"type": "mission", "phase": phase, "t_s": float(t_s)}))
