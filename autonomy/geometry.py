@@ -302,9 +302,7 @@ class PrismSet:
             out[~finite] = True
             p = np.where(finite[:, None], p, 0.0)
             q = np.where(finite[:, None], q, 0.0)
-        px, py, pz = p[:, 0], p[:, 1], p[:, 2]
-        qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
-        seg, piece = self._candidates(px, py, qx, qy)
+        seg, piece = self._candidates(p[:, 0], p[:, 1], q[:, 0], q[:, 1])
         if not finite.all():
             ok = finite[seg]
             seg, piece = seg[ok], piece[ok]

@@ -163,7 +163,7 @@ class RunWriter:
     def __init__(self, out_dir: Path | str, scenario: dict[str, Any],
                  uav_ids: Iterable[int], target_ids: Iterable[int]):
         self.out_dir = Path(out_dir)
-        _prepare_dir(self.out_dir)
+        prepare_run_dir(self.out_dir)
         write_json_atomic(self.out_dir / SCENARIO_FILE, scenario)
         (self.out_dir / TRACKS_DIR).mkdir(exist_ok=True)
         self._uav = {int(i): _CsvAppender(uav_track_path(self.out_dir, int(i)), UAV_COLUMNS)
@@ -219,7 +219,9 @@ class RunWriter:
         self.close()
 
 
-def _prepare_dir(out_dir: Path) -> None:
+def prepare_run_dir(out_dir: Path, stale_globs: tuple[str, ...] = ()) -> None:
+    """An empty directory, or an earlier run directory whose files are cleared; `stale_globs`:
+    more of a harness's own files (relative patterns) to clear, e.g. the SITL fleet's logs."""
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"{out_dir}: exists and is not a directory")
     if out_dir.is_dir():
@@ -230,7 +232,8 @@ def _prepare_dir(out_dir: Path) -> None:
         # Files of an earlier run would otherwise sit next to this run's and describe another
         # mission; only our own file patterns are removed.
         (out_dir / REPORT_FILE).unlink(missing_ok=True)
-        for stale in [*(out_dir / TRACKS_DIR).glob("*.csv"), *(out_dir / PLOTS_DIR).glob("*.png")]:
+        patterns = (f"{TRACKS_DIR}/*.csv", f"{PLOTS_DIR}/*.png", *stale_globs)
+        for stale in [p for pattern in patterns for p in out_dir.glob(pattern)]:
             stale.unlink()
     try:
         out_dir.mkdir(parents=True, exist_ok=True)

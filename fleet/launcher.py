@@ -38,7 +38,7 @@ from typing import TextIO
 import yaml
 
 from autonomy.errors import UserError
-from autonomy.rundir import REPORT_FILE, SCENARIO_FILE, write_json_atomic
+from autonomy.rundir import REPORT_FILE, SCENARIO_FILE, prepare_run_dir, write_json_atomic
 from autonomy.scenario import Scenario
 from autonomy.scenario_load import scenario_to_dict
 from fleet.progress import FleetProgress, result_table
@@ -115,20 +115,7 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 def prepare_out_dir(out_dir: Path) -> None:
     """The run-directory rule of autonomy.rundir (empty, or an earlier run directory), applied
     before anything is written; the stale logs of an earlier run go too."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise UserError(f"{out_dir}: exists and is not a directory")
-    if out_dir.is_dir():
-        entries = [p for p in out_dir.iterdir() if not p.name.startswith(".")]
-        if entries and not (out_dir / SCENARIO_FILE).exists():
-            raise UserError(f"{out_dir}: directory is not empty and is not a run directory; "
-                            "choose a new --out")
-        (out_dir / REPORT_FILE).unlink(missing_ok=True)
-        for stale in [*(out_dir / LOGS_DIR).glob("*.log"), *(out_dir / TLOGS_DIR).glob("*.tlog")]:
-            stale.unlink()
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"{out_dir}: cannot create the run directory: {exc.strerror}") from exc
+    prepare_run_dir(out_dir, (f"{LOGS_DIR}/*.log", f"{TLOGS_DIR}/*.tlog"))
 
 
 def load_peer_config(base: Path):

@@ -10,7 +10,6 @@ of its own that ignores SIGTERM too (the launcher must not leave it behind).
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import signal
 import subprocess

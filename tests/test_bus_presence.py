@@ -5,7 +5,6 @@ from __future__ import annotations
 import signal
 import time
 
-import pytest
 
 from busnet import SITL_CONFIG, Peer, endpoint, fleet_name, free_port, wait_for
 from fleet.bus import BusConfig, FleetBus, Handlers, ObserverRole

@@ -4,6 +4,7 @@ ground station, as the onboard service or MAVProxy would drive it."""
 from __future__ import annotations
 
 import math
+import re
 import random
 import socket
 import subprocess
@@ -619,7 +620,10 @@ def test_rates_and_duration_from_the_command_line(city_file):
         # --duration: it stops by itself at 40 sim s (2 wall s at 20x) with status 0.
         assert v.proc.wait(timeout=20) == 0
         stats = v.stop()
-        assert "sim 40.0 s, " in stats
+        # The vehicle boots on the shared clock when its process is up (a few ticks after the
+        # epoch on a loaded machine) and stops on the first tick at or past 40 s.
+        sim_s = float(re.search(r"sim ([0-9.]+) s, ", stats).group(1))
+        assert 40.0 <= sim_s <= 40.0 + 0.1 + 0.05, stats
     finally:
         v.stop()
         gs.close()

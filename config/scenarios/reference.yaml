@@ -370,6 +370,7 @@ planner:
   deadline_s: 0.5
   goal_bias: 0.2
   safety_radius_m: 5.0
+  shadow_margin_m: 3.0
   uncertainty: linear
   sigma_s: 0.0
   speed_policy: v_opt
