@@ -25,12 +25,11 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-from autonomy.rrt import arc_coefficients
+from autonomy.rrt import SunMemo, arc_coefficients
 
 
 _QUAD_SEGS = 4
 _ARC_CACHE_SIZE = 256
-_SUN_MEMO_SIZE = 100_000
 # Grids kept (oldest dropped first): enough for a 200 s horizon at a 60 s sun update period.
 _GRIDS_KEPT = 8
 # Extra growth so a cell centre within float rounding of the grown boundary is never free.
@@ -76,19 +75,10 @@ class GridMotionCheck:
             raise ValueError("shadow_margin_m must be finite and >= 0")
         self.shadow_margin_m = float(shadow_margin_m)
         self._grids: dict[object, _Grid] = {}
-        self._sun_by_t: dict[float, object] = {}
+        self._sun = SunMemo(world)
         self._obstacles_grown = None
         self._arc_cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
-    def _sun(self, t_s: float):
-        sun = self._sun_by_t.get(t_s)
-        if sun is None:
-            if len(self._sun_by_t) >= _SUN_MEMO_SIZE:
-                # Plans start at ever later times on a long mission: keep the memo bounded.
-                self._sun_by_t.clear()
-            sun = self.world.sun_state(t_s)
-            self._sun_by_t[t_s] = sun
-        return sun
 
     def grid(self, t_s: float) -> _Grid:
         # Without shadows the grid does not depend on the sun: one key.

@@ -70,6 +70,25 @@ CONNECT_CLOSE_STEPS = 3
 SHARED_TREE_BUDGET = 2.0
 # Entries of a motion check's time -> sun memo before it is cleared.
 _SUN_MEMO_SIZE = 100_000
+
+
+class SunMemo:
+    """`world.sun_state(t)` memoised per exact time: motion checks ask for the same few plan
+    times over and over, and a solar-position computation costs tens of microseconds."""
+
+    def __init__(self, world) -> None:
+        self.world = world
+        self._by_t: dict[float, object] = {}
+
+    def __call__(self, t_s: float):
+        sun = self._by_t.get(t_s)
+        if sun is None:
+            if len(self._by_t) >= _SUN_MEMO_SIZE:
+                # Plans start at ever later times on a long mission: keep the memo bounded.
+                self._by_t.clear()
+            sun = self.world.sun_state(t_s)
+            self._by_t[t_s] = sun
+        return sun
 # Probe length for the start check: a point is valid when a zero-length move from it is.
 _PROBE_M = 1e-6
 
@@ -140,17 +159,8 @@ class WorldMotionCheck:
         """`shadows=False`: buildings and D only (`shadow_rule: energy_margin`)."""
         self.world = world
         self.shadows = bool(shadows)
-        self._sun_by_t: dict[float, object] = {}
+        self._sun = SunMemo(world)
 
-    def _sun(self, t_s: float):
-        sun = self._sun_by_t.get(t_s)
-        if sun is None:
-            if len(self._sun_by_t) >= _SUN_MEMO_SIZE:
-                # Plans start at ever later times on a long mission: keep the memo bounded.
-                self._sun_by_t.clear()
-            sun = self.world.sun_state(t_s)
-            self._sun_by_t[t_s] = sun
-        return sun
 
     def __call__(self, a_xy: np.ndarray, b_xy: np.ndarray, t_s: np.ndarray) -> np.ndarray:
         a_xy = np.asarray(a_xy, dtype=float).reshape(-1, 2)
