@@ -74,7 +74,7 @@ _SUN_MEMO_SIZE = 100_000
 
 class SunMemo:
     """`world.sun_state(t)` memoised per exact time: motion checks ask for the same few plan
-    times over and over, and a solar-position computation costs tens of microseconds."""
+    times over and over, and only a changed sun state needs new shadow geometry."""
 
     def __init__(self, world) -> None:
         self.world = world
