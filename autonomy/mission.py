@@ -13,9 +13,10 @@ measures plan times and enforces `planner.deadline_s`). Each tick k (t_k = k * d
    UAV, updates sun exposure and battery.
 
 Visits are stretches of consecutive covered samples; the revisit time is eq. 12 by
-`autonomy.coverage`. Determinism: all randomness comes from `np.random.default_rng(seed)`'s
-children, one per UAV in index order, so a seed gives the same run whatever else is going on
-(provided no plan is cut short by the planner's wall-clock deadline, which depends on load).
+`autonomy.coverage`. Determinism: all randomness comes from one stream per UAV,
+`autonomy.navigator.uav_rng(seed, uav_id)` (the onboard service draws from the same), and the
+planner's deadline counts the planning thread's CPU time, so a seed gives the same run whatever
+else the machine is doing.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from autonomy.coverage import Visit, max_gap_with_ends_s, merge_visits, revisit_time
+from autonomy.navigator import uav_rng
 from autonomy.rundir import EventRecord, TargetSample, UavSample, VisitRecord
 from autonomy.scenario import Scenario, UavSpec
 from autonomy.trajectory import Trajectory
@@ -68,6 +70,8 @@ class PlannerStats:
     decision_times_s: tuple[float, ...] = ()    # per planner call (a decision: one tree for
                                                 # all candidates; a replan: one target)
     failed_decisions: int = 0                   # decisions where no candidate had a plan
+    prepared: int = 0                           # decisions made ahead (planner.plan_ahead)
+    adopted: int = 0                            # of which taken over at the survey
 
 
 @dataclass(frozen=True)
@@ -168,7 +172,8 @@ class MissionResult:
                             sum(p.nodes for p in ps),
                             tuple(x for p in ps for x in p.plan_times_s),
                             tuple(x for p in ps for x in p.decision_times_s),
-                            sum(p.failed_decisions for p in ps))
+                            sum(p.failed_decisions for p in ps), sum(p.prepared for p in ps),
+                            sum(p.adopted for p in ps))
 
     @property
     def collisions(self) -> int:
@@ -230,7 +235,7 @@ def simulate(scenario: Scenario, pilot_factory: PilotFactory, *, seed: int,
     uav_specs, target_specs = scenario.uavs, scenario.targets
     n_uav, n_tgt = len(uav_specs), len(target_specs)
     trajectories = tuple(Trajectory.from_spec(t) for t in target_specs)
-    rngs = np.random.default_rng(seed).spawn(n_uav)
+    rngs = [uav_rng(seed, u.id) for u in uav_specs]
     pilots = [pilot_factory(scenario, world, trajectories, i, rngs[i]) for i in range(n_uav)]
     models = [vehicle_model(u) for u in uav_specs]
     states = [initial_state(u, scenario.altitude_m) for u in uav_specs]
@@ -429,6 +434,8 @@ def report_dict(result: MissionResult, *, scenario_file: str | None = None,
             "failed_decisions": p.failed_decisions,
             "decision_time_p50_s": percentile(p.decision_times_s, 50),
             "decision_time_p95_s": percentile(p.decision_times_s, 95),
+            "decisions_prepared": p.prepared,
+            "decisions_adopted": p.adopted,
         },
     }
 
@@ -460,7 +467,7 @@ class NavigatorPilot:
     def stats(self) -> PlannerStats:
         s = self.navigator.stats
         return PlannerStats(s.plans, s.failures, s.nodes, s.plan_times_s, s.decision_times_s,
-                            s.failed_decisions)
+                            s.failed_decisions, s.prepared, s.adopted)
 
     def update(self, view: FleetView) -> PilotOutput:
         from autonomy.navigator import FleetView as NavFleetView
@@ -477,8 +484,14 @@ class NavigatorPilot:
         else:
             targets = [TargetView(tr.target_id, x, y, tr)
                        for tr, (x, y) in zip(self.trajectories, view.target_xy)]
-        out = self.navigator.update(view.t_s, view.states[self.index], NavFleetView(peers, seen),
-                                    targets)
+        fleet = NavFleetView(peers, seen)
+        own = view.states[self.index]
+        out = self.navigator.update(view.t_s, own, fleet, targets)
+        if self.navigator.needs_preparation():
+            # Time stands still here, so the decision after this leg is made at once; the
+            # onboard service makes it in a worker while the vehicle flies the leg.
+            plan = self.navigator.state.plan
+            self.navigator.offer(self.navigator.prepare(own, fleet, targets), plan)
         return PilotOutput(out.command, tuple(PilotEvent(e.kind.value, e.target_id, e.detail)
                                               for e in out.events))
 

@@ -39,6 +39,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from autonomy import ahead
 from autonomy.choice import (RANKED_POLICIES, Estimate, candidates, choose, choose_ranked, partition,
                              rollout_ranking, uncertainty)
 from autonomy.plan_grid import GridMotionCheck, GridSource
@@ -134,6 +135,17 @@ class NavigatorStats:
     plan_times_s: tuple[float, ...] = ()        # per plan: time until it was settled
     decision_times_s: tuple[float, ...] = ()    # per planner call (a decision: all its
                                                 # candidates; a replan: one target)
+    prepared: int = 0                           # decisions made ahead (plan-ahead)
+    adopted: int = 0                            # of which taken over at the survey
+
+    def plus(self, other: "NavigatorStats") -> "NavigatorStats":
+        """Both calls' counts (a decision prepared ahead adds its own to the UAV's)."""
+        return NavigatorStats(
+            self.plans + other.plans, self.found + other.found,
+            self.failures + other.failures, self.failed_decisions + other.failed_decisions,
+            self.nodes + other.nodes, self.plan_times_s + other.plan_times_s,
+            self.decision_times_s + other.decision_times_s, self.prepared + other.prepared,
+            self.adopted + other.adopted)
 
     def p(self, q: float, decisions: bool = False) -> float | None:
         values = self.decision_times_s if decisions else self.plan_times_s
@@ -152,6 +164,8 @@ class NavigatorState:
     retry_at_s: float = -math.inf
     avoiding: tuple[int, ...] = ()
     stats: NavigatorStats = NavigatorStats()
+    ahead: "ahead.PreparedDecision | None" = None   # the next decision, made ahead
+    ahead_for: InterceptPlan | None = None    # the plan a preparation was last made for
 
 
 @dataclass(frozen=True)
@@ -167,7 +181,7 @@ class Navigator:
                  settings: PlannerSettings, rng: np.random.Generator, *,
                  config: NavigatorConfig = NavigatorConfig(),
                  motion_check: MotionCheck | None = None,
-                 clock: Callable[[], float] = time.perf_counter,
+                 clock: Callable[[], float] = time.thread_time,
                  mission_end_s: float | None = None,
                  grid_source: GridSource | None = None) -> None:
         """`grid_source`: where the planning grids come from when several processes plan
@@ -178,6 +192,9 @@ class Navigator:
         self.radius_m = float(radius_m)
         self.settings = settings
         self.rng = rng
+        # Decisions made ahead draw from their own stream: how many of them a harness makes
+        # (and whether they are taken over) then leaves the replans' draws alone.
+        self.ahead_rng = rng.spawn(1)[0]
         self.config = config
         self.check = (motion_check if motion_check is not None
                       else GridMotionCheck(world, shadow_margin_m=settings.shadow_margin_m,
@@ -199,7 +216,7 @@ class Navigator:
     def from_scenario(cls, scenario, world, uav_index: int, rng: np.random.Generator, *,
                       config: NavigatorConfig = NavigatorConfig(),
                       motion_check: MotionCheck | None = None,
-                      clock: Callable[[], float] = time.perf_counter) -> "Navigator":
+                      clock: Callable[[], float] = time.thread_time) -> "Navigator":
         """The navigator of `scenario.uavs[uav_index]` with the scenario's planner settings."""
         spec = scenario.uavs[uav_index]
         model = VehicleModel(max_speed_m_s=spec.max_speed_m_s,
@@ -218,6 +235,78 @@ class Navigator:
     @property
     def stats(self) -> NavigatorStats:
         return self.state.stats
+
+    def needs_preparation(self) -> bool:
+        """Is a plan being flown whose follow-up decision has not been prepared yet?"""
+        st = self.state
+        return (self.settings.plan_ahead and st.mode is Mode.PURSUE and st.plan is not None
+                and st.plan.found and st.ahead_for is not st.plan)
+
+    def prepare(self, own: VehicleState, fleet: FleetView,
+                targets: Sequence[TargetView]) -> "ahead.PreparedDecision | None":
+        """The decision that will follow the visit the current plan ends in, made now from
+        the plan's end (autonomy.ahead). Reads the navigator's state but changes nothing, so
+        a harness may run it beside `update` (the onboard service does, in another thread);
+        the result counts only once `offer`ed."""
+        st = self.state
+        plan, nn = st.plan, st.nn
+        if plan is None or nn is None:
+            return None
+        start = ahead.start_of(plan, own)
+        if start is None:
+            return None
+        basis = dict(fleet.last_visit_s)
+        view = FleetView(fleet.peers, ahead.assumed_last_visits(basis, nn, start.t_s))
+        # Plans for every candidate the others' claims may leave: the choice among them is
+        # made again at the survey, with the claims and visits of then.
+        ranked = self.settings.policy in RANKED_POLICIES
+        cands = self._candidates(start.t_s, start, view, targets, claims=ranked)
+        events: list[NavEvent] = []
+        decided, plans = self._decide(NavigatorState(), start.t_s, start, view, targets,
+                                      events, rng=self.ahead_rng, cands=cands)
+        tracks = {t.target_id: t.trajectory for t in targets if t.target_id in cands}
+        return ahead.PreparedDecision(plan, start.t_s, start, basis, decided, plans, tracks)
+
+    def offer(self, prepared: "ahead.PreparedDecision | None", plan: InterceptPlan) -> None:
+        """Keep a decision `prepare`d for `plan` (None: the preparation found nothing to do),
+        if that plan is still the one being flown. Its cost counts in the stats either way."""
+        st = self.state
+        if prepared is not None:
+            st = replace(st, stats=st.stats.plus(prepared.decided.stats)
+                         .plus(NavigatorStats(prepared=1)))
+        if st.plan is plan:
+            st = replace(st, ahead=prepared, ahead_for=plan)
+        self.state = st
+
+    def _takes_over(self, st: NavigatorState, t_s: float, own: VehicleState, fleet: FleetView,
+                    targets: Sequence[TargetView]):
+        """At a real survey (not a yield), the choice among the prepared plans with today's
+        candidates and gammas, as the paper would choose now; None when the preparation does
+        not hold or misses a candidate of now (then the decision is made now)."""
+        prepared, seen = st.ahead, fleet.last_visit_s.get(st.nn)
+        if prepared is None or seen is None or seen < st.chosen_at_s:
+            return None
+        claims = {p.uav_id: p.claim for p in fleet.peers}
+        if not ahead.holds(prepared, st.plan, t_s):
+            return None
+        cands = self._candidates(t_s, own, fleet, targets)
+        if self.settings.policy in RANKED_POLICIES:
+            # The rollout ranks on estimates it made then: take its choice if nothing moved.
+            best = ahead.unchanged_choice(prepared, fleet.last_visit_s, claims, self.uav_id)
+            return best if best is not None and best.target_id in cands else None
+        planned = {p.target_id: p for p in prepared.plans}
+        if not cands or not set(cands) <= set(planned):
+            return None
+        return choose([planned[tid] for tid in cands], self._gammas(t_s, fleet, cands),
+                      self.settings.policy, self.ahead_rng)
+
+    def _adopt(self, st: NavigatorState, t_s: float, best,
+               events: list[NavEvent]) -> NavigatorState:
+        prepared = st.ahead
+        plan = ahead.bridge(st.plan, best.plan, t_s)
+        stats = st.stats.plus(NavigatorStats(adopted=1))
+        return self._chosen(st, t_s, best, prepared.tracks[best.target_id], stats, events,
+                            plan, " (planned ahead)")
 
     def update(self, t_s: float, own: VehicleState, fleet: FleetView,
                targets: Sequence[TargetView]) -> NavigatorOutput:
@@ -254,14 +343,18 @@ class Navigator:
 
         if st.mode is Mode.PURSUE and st.nn is not None:
             st, why = self._pursuit_status(st, t_s, own, fleet, by_id, events)
-            if why == "surveyed":
-                st = replace(st, mode=Mode.DECIDE, nn=None, plan=None, plan_track=None)
+            best = self._takes_over(st, t_s, own, fleet, targets) if why == "surveyed" else None
+            if best is not None:
+                st = self._adopt(st, t_s, best, events)
+            elif why == "surveyed":
+                st = replace(st, mode=Mode.DECIDE, nn=None, plan=None, plan_track=None,
+                             ahead=None)
             elif why:
                 st = self._replan(st, t_s, own, by_id, why, events)
         if st.mode is Mode.FALLBACK and t_s >= st.retry_at_s:
             st = replace(st, mode=Mode.DECIDE)
         if st.mode is Mode.DECIDE:
-            st = self._decide(st, t_s, own, fleet, targets, events)
+            st, _ = self._decide(st, t_s, own, fleet, targets, events)
 
         self.state = st
         if st.mode is Mode.PURSUE and st.plan is not None:
@@ -271,26 +364,42 @@ class Navigator:
         return self._out(self._safe_command(own), events)
 
     # --- Alg. 2/3 decision ----------------------------------------------------------------
-    def _decide(self, st: NavigatorState, t_s: float, own: VehicleState, fleet: FleetView,
-                targets: Sequence[TargetView], events: list[NavEvent]) -> NavigatorState:
+    def _candidates(self, t_s: float, own: VehicleState, fleet: FleetView,
+                    targets: Sequence[TargetView], *, claims: bool = True) -> tuple[int, ...]:
+        """Alg. 3's candidates: the own partition (eq. 17) minus others' claims, else every
+        unclaimed target; targets under a camera right now are being visited and left out.
+        Without `claims`, a superset: what the others' claims may leave by the time it
+        matters (plan-ahead)."""
         uav_xy = {self.uav_id: (own.east_m, own.north_m)}
         uav_xy.update({p.uav_id: (p.east_m, p.north_m) for p in fleet.peers})
         target_xy = {t.target_id: (t.east_m, t.north_m) for t in targets}
-        claims = {p.uav_id: p.claim for p in fleet.peers}
-        # A target under surveillance right now is being visited: not a candidate.
+        claimed = {p.uav_id: p.claim for p in fleet.peers} if claims else {}
         busy = {tid for tid, seen in fleet.last_visit_s.items() if seen >= t_s}
         open_targets = {tid: xy for tid, xy in target_xy.items() if tid not in busy}
-        cands = candidates(self.uav_id, partition(uav_xy, open_targets), claims,
-                           sorted(open_targets))
+        return candidates(self.uav_id, partition(uav_xy, open_targets), claimed,
+                          sorted(open_targets))
+
+    def _gammas(self, t_s: float, fleet: FleetView, cands: Sequence[int]) -> dict[int, float]:
+        return {tid: uncertainty(t_s, fleet.last_visit_s.get(tid), self.settings)
+                for tid in cands}
+
+    def _decide(self, st: NavigatorState, t_s: float, own: VehicleState, fleet: FleetView,
+                targets: Sequence[TargetView], events: list[NavEvent],
+                rng: np.random.Generator | None = None,
+                cands: Sequence[int] | None = None
+                ) -> tuple[NavigatorState, tuple[InterceptPlan, ...]]:
+        """The decision (state after it) and every plan it made."""
+        rng = self.rng if rng is None else rng
+        if cands is None:
+            cands = self._candidates(t_s, own, fleet, targets)
         by_id = {t.target_id: t for t in targets}
-        gammas = {tid: uncertainty(t_s, fleet.last_visit_s.get(tid), self.settings)
-                  for tid in cands}
+        gammas = self._gammas(t_s, fleet, cands)
         began = self.clock()
         if self.settings.policy in RANKED_POLICIES:
-            plans, best = self._ranked_decision(own, t_s, cands, by_id, fleet, gammas)
+            plans, best = self._ranked_decision(own, t_s, cands, by_id, fleet, gammas, rng)
         else:
-            plans = self._plans_for(own, cands, by_id)
-            best = choose(plans, gammas, self.settings.policy, self.rng)
+            plans = self._plans_for(own, cands, by_id, rng)
+            best = choose(plans, gammas, self.settings.policy, rng)
         stats = _count(st.stats, plans, self.clock() - began)
         if best is None:
             events.append(NavEvent(t_s, EventKind.PLAN_FAILED, None,
@@ -298,31 +407,40 @@ class Navigator:
                                    or "no target to pursue"))
             return replace(st, mode=Mode.FALLBACK, nn=None, plan=None, plan_track=None,
                            retry_at_s=t_s + self.config.retry_period_s,
-                           stats=replace(stats, failed_decisions=stats.failed_decisions + 1))
-        shade = self._crosses_shadow(best.plan, own.t_s)
+                           stats=replace(stats, failed_decisions=stats.failed_decisions + 1)
+                           ), plans
+        return self._chosen(st, t_s, best, by_id[best.target_id].trajectory, stats, events,
+                            best.plan, ""), plans
+
+    def _chosen(self, st: NavigatorState, t_s: float, best, track: Trajectory,
+                stats: NavigatorStats, events: list[NavEvent], plan: InterceptPlan,
+                note: str) -> NavigatorState:
+        shade = self._crosses_shadow(best.plan, best.plan.start_t_s)
         events.append(NavEvent(t_s, EventKind.CHOSE, best.target_id,
                                f"L={best.plan.length_m:.0f} m gamma={best.gamma:.1f} "
-                               f"score={best.score:.4g}" + (" via shadow" if shade else "")))
+                               f"score={best.score:.4g}" + (" via shadow" if shade else "")
+                               + note))
         return replace(st, mode=Mode.PURSUE, nn=best.target_id, chosen_at_s=t_s,
-                       plan=best.plan, plan_track=by_id[best.target_id].trajectory,
-                       plan_may_shade=shade, checked_at_s=t_s, stats=stats)
+                       plan=plan, plan_track=track, plan_may_shade=shade, checked_at_s=t_s,
+                       stats=stats, ahead=None, ahead_for=None)
 
     def _plans_for(self, own: VehicleState, cands: Sequence[int],
-                   by_id: Mapping[int, TargetView]) -> tuple[InterceptPlan, ...]:
-        plans = self._plans(own, [by_id[tid].trajectory for tid in cands]) if cands else ()
+                   by_id: Mapping[int, TargetView],
+                   rng: np.random.Generator) -> tuple[InterceptPlan, ...]:
+        plans = self._plans(own, [by_id[tid].trajectory for tid in cands], rng) if cands else ()
         # The view's id is the target's identity, whatever id its trajectory carries.
         return tuple(replace(p, target_id=tid) for p, tid in zip(plans, cands))
 
     def _ranked_decision(self, own: VehicleState, t_s: float, cands: Sequence[int],
                          by_id: Mapping[int, TargetView], fleet: FleetView,
-                         gammas: Mapping[int, float]):
+                         gammas: Mapping[int, float], rng: np.random.Generator):
         """Policy "rollout": rank the candidates on cheap estimates, plan Alg. 1 to the best
         one only; if it has no intercept, plan the others (one shared tree) and take the
         best-ranked that has one. Fewer targets per tree is what pays for the look-ahead.
         "rollout_planned": plan every candidate (as nn_lambda), look ahead from the plans."""
         tracks = {tid: by_id[tid].trajectory for tid in cands}
         if self.settings.policy == "rollout_planned":
-            plans = self._plans_for(own, cands, by_id)
+            plans = self._plans_for(own, cands, by_id, rng)
             first = {p.target_id: Estimate(p.target_id, p.intercept_t_s, p.path[-1].east_m,
                                            p.path[-1].north_m) for p in plans if p.found}
             order = rollout_ranking(own.east_m, own.north_m, own.t_s, tracks,
@@ -331,37 +449,38 @@ class Navigator:
             return plans, choose_ranked(plans, order, gammas)
         order = rollout_ranking(own.east_m, own.north_m, own.t_s, tracks, fleet.last_visit_s,
                                 self.settings, self.speed_m_s, self.radius_m)
-        plans = self._plans_for(own, order[:1], by_id)
+        plans = self._plans_for(own, order[:1], by_id, rng)
         if not any(p.found for p in plans) and len(order) > 1:
-            plans = plans + self._plans_for(own, order[1:], by_id)
+            plans = plans + self._plans_for(own, order[1:], by_id, rng)
         return plans, choose_ranked(plans, order, gammas)
 
     def _plan(self, own: VehicleState, trajectory: Trajectory) -> InterceptPlan:
-        return self._plans(own, [trajectory])[0]
+        return self._plans(own, [trajectory], self.rng)[0]
 
-    def _plans(self, own: VehicleState, trajectories: Sequence[Trajectory]
-               ) -> tuple[InterceptPlan, ...]:
+    def _plans(self, own: VehicleState, trajectories: Sequence[Trajectory],
+               rng: np.random.Generator) -> tuple[InterceptPlan, ...]:
         """Alg. 1 to every trajectory from the current state, one shared tree. With the
         energy-margin rule, first without the shadow constraint; a target whose shadow-crossing
         plan the battery cannot afford is planned again in sun only."""
         if not self.margin_rule:
-            return self._plan_with(self.check, self._exact, own, trajectories)
-        free = self._plan_with(self._free, self._free_exact, own, trajectories)
+            return self._plan_with(self.check, self._exact, own, trajectories, rng)
+        free = self._plan_with(self._free, self._free_exact, own, trajectories, rng)
         good = [p.found and self.affordable(p, own) for p in free]
         redo = [tr for tr, g in zip(trajectories, good) if not g]
-        sunny = iter(self._plan_with(self.check, self._exact, own, redo) if redo else ())
+        sunny = iter(self._plan_with(self.check, self._exact, own, redo, rng) if redo else ())
         return tuple(p if g else next(sunny) for p, g in zip(free, good))
 
     def _plan_with(self, check: MotionCheck, exact: MotionCheck, own: VehicleState,
-                   trajectories: Sequence[Trajectory]) -> tuple[InterceptPlan, ...]:
+                   trajectories: Sequence[Trajectory],
+                   rng: np.random.Generator) -> tuple[InterceptPlan, ...]:
         plans = plan_intercepts(own, trajectories, self.world, self.model, self.radius_m,
-                                self.settings, self.rng, is_valid=check, clock=self.clock,
+                                self.settings, rng, is_valid=check, clock=self.clock,
                                 speed_m_s=self.speed_m_s)
         if plans and plans[0].status is PlanStatus.START_INVALID and check is not exact:
             # A fast check is conservative: a start inside its margin (e.g. a scenario start
             # close to a wall) may still be legal. The exact check decides then.
             plans = plan_intercepts(own, trajectories, self.world, self.model, self.radius_m,
-                                    self.settings, self.rng, is_valid=exact,
+                                    self.settings, rng, is_valid=exact,
                                     clock=self.clock, speed_m_s=self.speed_m_s)
         return plans
 
@@ -619,6 +738,12 @@ class Navigator:
 
     def _out(self, command: UnicycleCommand, events: list[NavEvent]) -> NavigatorOutput:
         return NavigatorOutput(command, tuple(events), self.state.mode, self.state.nn)
+
+
+def uav_rng(seed: int, uav_id: int) -> np.random.Generator:
+    """The random stream of one UAV's planner in a run of `seed`: the same in the in-process
+    simulator and in the onboard service, so both harnesses plan from the same draws."""
+    return np.random.default_rng([seed, uav_id])
 
 
 def avoid_lookahead_s(speed_m_s: float, yaw_rate_rad_s: float, d_safe_m: float,

@@ -155,6 +155,9 @@ class PlannerSettings:
     # `target_fix_period_s` (0: camera only), and predicts its motion (autonomy.predict).
     target_knowledge: str = "known"
     target_fix_period_s: float = 10.0
+    # Beyond the paper's timing (autonomy.ahead): the decision that follows a visit is made
+    # while flying toward it, from the plan's end; false decides at the survey, as the paper.
+    plan_ahead: bool = True
 
 
 @dataclass(frozen=True)
