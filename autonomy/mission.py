@@ -122,11 +122,20 @@ class UavSummary:
     start_energy_j: float
     final_energy_j: float
     min_energy_j: float
-    shadow_time_s: float
+    shadow_time_s: float           # all phases: shadow_time_at_z_s + shadow_time_transit_s
     collisions: int                # entries into a building (eq. 7); must be 0
-    time_in_building_s: float
+    time_in_building_s: float      # all phases, as shadow_time_s
     min_separation_m: float        # closest approach to another UAV (inf with one UAV)
     planner: PlannerStats
+    # Split by flight phase (autonomy.flight_phase): at z (within AT_ALTITUDE_TOLERANCE_M, the
+    # mission) and transit (ground, climb, descent, RTL), so that a take-off through a shadowed
+    # street does not read as a broken no-fly rule at z.
+    shadow_time_at_z_s: float
+    shadow_time_transit_s: float
+    time_in_building_at_z_s: float
+    time_in_building_transit_s: float
+    min_clearance_at_z_m: float    # horizontal, to walls of buildings at least as tall as
+    min_clearance_transit_m: float  # the UAV; < 0 inside one; inf: no such sample or building
 
 
 @dataclass(frozen=True)
@@ -307,6 +316,8 @@ def _uav_summaries(specs: Sequence[UavSpec], hist: np.ndarray, dt_s: float, worl
                    stats: Sequence[PlannerStats]) -> tuple[UavSummary, ...]:
     """Per-UAV figures from the (K+1, U, fields) history. Row 0 is the start state; the speed,
     power and solar power of row k > 0 were applied over [t_k-1, t_k]."""
+    from autonomy.flight_phase import building_clearance_m, phase_figures
+
     n_rows, n_uav, _ = hist.shape
     applied = hist[1:]
     pos = hist[:, :, [_H["east_m"], _H["north_m"], _H["up_m"]]]
@@ -320,6 +331,10 @@ def _uav_summaries(specs: Sequence[UavSpec], hist: np.ndarray, dt_s: float, worl
         min_sep = sep.min(axis=(0, 2))
     else:
         min_sep = np.full(n_uav, np.inf)
+    clearance = building_clearance_m(world.polygons, world.heights_m,
+                                     pos.reshape(-1, 3)).reshape(n_rows, n_uav)
+    phases = [phase_figures(pos[:, i, 2], hist[:, i, _H["sunlit"]] >= 0.5, inside[:, i],
+                            clearance[:, i], world.altitude_m, dt_s) for i in range(n_uav)]
     return tuple(UavSummary(
         id=spec.id,
         distance_m=float(np.abs(applied[:, i, _H["speed_m_s"]]).sum() * dt_s),
@@ -332,7 +347,14 @@ def _uav_summaries(specs: Sequence[UavSpec], hist: np.ndarray, dt_s: float, worl
         collisions=int(entries[:, i].sum()),
         time_in_building_s=float(inside[1:, i].sum() * dt_s),
         min_separation_m=float(min_sep[i]),
-        planner=stats[i]) for i, spec in enumerate(specs))
+        planner=stats[i],
+        shadow_time_at_z_s=phases[i].shadow_time_at_z_s,
+        shadow_time_transit_s=phases[i].shadow_time_transit_s,
+        time_in_building_at_z_s=phases[i].time_in_building_at_z_s,
+        time_in_building_transit_s=phases[i].time_in_building_transit_s,
+        min_clearance_at_z_m=phases[i].min_clearance_at_z_m,
+        min_clearance_transit_m=phases[i].min_clearance_transit_m)
+        for i, spec in enumerate(specs))
 
 
 def _stretches(t_grid: np.ndarray, flags: np.ndarray) -> list[Visit]:
@@ -373,6 +395,10 @@ def report_dict(result: MissionResult, *, scenario_file: str | None = None,
                 revisit_bound=None) -> dict:
     """report.json (spec: docs/outputs.md). `revisit_bound`: the scenario's
     `autonomy.bound.RevisitBound`, reported beside the achieved figures."""
+    def finite_or_none(x: float) -> float | None:
+        # JSON has no inf: a figure with nothing to measure (one UAV, no tall building) is null.
+        return x if math.isfinite(x) else None
+
     p = result.planner
     bound = None
     if revisit_bound is not None:
@@ -410,9 +436,15 @@ def report_dict(result: MissionResult, *, scenario_file: str | None = None,
             "final_energy_j": u.final_energy_j,
             "min_battery_j": u.min_energy_j,
             "shadow_time_s": u.shadow_time_s,
+            "shadow_time_at_z_s": u.shadow_time_at_z_s,
+            "shadow_time_transit_s": u.shadow_time_transit_s,
             "collisions": u.collisions,
             "time_in_building_s": u.time_in_building_s,
-            "min_separation_m": u.min_separation_m if math.isfinite(u.min_separation_m) else None,
+            "time_in_building_at_z_s": u.time_in_building_at_z_s,
+            "time_in_building_transit_s": u.time_in_building_transit_s,
+            "min_clearance_at_z_m": finite_or_none(u.min_clearance_at_z_m),
+            "min_clearance_transit_m": finite_or_none(u.min_clearance_transit_m),
+            "min_separation_m": finite_or_none(u.min_separation_m),
             "plans": u.planner.plans,
             "plan_failures": u.planner.failures,
         } for u in result.uavs],

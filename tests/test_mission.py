@@ -53,6 +53,13 @@ def test_report_keys_and_invariants(chase_run):
         assert u["collisions"] == 0
         assert u["min_battery_j"] > 0.0
         assert u["distance_m"] > 0.0
+        # In-process UAVs fly at z from t = 0: everything is the at-z phase, nothing transit.
+        assert u["shadow_time_transit_s"] == 0.0 and u["time_in_building_transit_s"] == 0.0
+        assert u["shadow_time_at_z_s"] == u["shadow_time_s"]
+        assert u["time_in_building_at_z_s"] == u["time_in_building_s"]
+        assert u["min_clearance_transit_m"] is None
+        # Every block of this city is below z (tall_m=60): no wall to measure at z.
+        assert u["min_clearance_at_z_m"] is None
         # The battery balance closes: start + harvest - use = final (unless clamped at full).
         assert u["final_energy_j"] <= (u["start_energy_j"] + u["energy_harvested_j"]
                                        - u["energy_used_j"] + 1e-6)
@@ -132,6 +139,16 @@ def test_flying_through_a_tall_building_is_counted_as_a_collision():
     assert hit.time_in_building_s == pytest.approx(10.0, abs=1.0)   # 100 m at 10 m/s
     assert over_low.collisions == 0 and over_low.time_in_building_s == 0.0
     assert result.collisions == 1
+    # At z the whole time: the entry is at z, none of it transit.
+    assert hit.time_in_building_at_z_s == hit.time_in_building_s
+    assert hit.time_in_building_transit_s == 0.0
+    # Clearance is signed: the 5 m samples pass x = 150, the tall block's middle, 50 m from
+    # its walls, so the deepest sample is -50 m.
+    assert hit.min_clearance_at_z_m == pytest.approx(-50.0)
+    # The 40 m block is below z and does not count; the tall block's corner (200, 200) is
+    # nearest, seen from the start (250, 340), and the UAV flies away from it.
+    assert over_low.min_clearance_at_z_m == pytest.approx(math.hypot(50.0, 140.0))
+    assert hit.min_clearance_transit_m == over_low.min_clearance_transit_m == math.inf
 
 
 def test_shadow_time_and_energy_bookkeeping():
@@ -146,6 +163,13 @@ def test_shadow_time_and_energy_bookkeeping():
     rs = simulate(shadowed, StraightPilot, seed=0, dt_s=0.5).uavs[0]
     rl = simulate(sunny, StraightPilot, seed=0, dt_s=0.5).uavs[0]
     assert rl.shadow_time_s == 0.0 and rs.shadow_time_s > 0.0
+    # Shadow at the mission altitude is the at-z figure (what the no-fly rule is about); the
+    # in-process UAV never climbs or lands, so no shadow time is transit.
+    assert rs.shadow_time_at_z_s == rs.shadow_time_s and rs.shadow_time_transit_s == 0.0
+    assert rl.shadow_time_at_z_s == rl.shadow_time_transit_s == 0.0
+    report = report_dict(simulate(shadowed, StraightPilot, seed=0, dt_s=0.5))["uavs"][0]
+    assert report["shadow_time_at_z_s"] == report["shadow_time_s"] == rs.shadow_time_s
+    assert report["shadow_time_transit_s"] == 0.0
     assert rs.energy_harvested_j < rl.energy_harvested_j
     power = base.uavs[0].power.power_w(10.0)
     assert rl.energy_used_j == pytest.approx(power * 30.0)
