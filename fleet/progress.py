@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from typing import Sequence, TextIO
 
+from autonomy.flight_phase import AT_ALTITUDE_TOLERANCE_M
 from autonomy.scenario import Scenario
 
 
@@ -75,13 +76,24 @@ def result_table(scenario: Scenario, report: dict | None, processes: Sequence[di
                      f" ({speed:.1f}x real time over {wall_s:.1f} s wall, all processes): max "
                      f"revisit {report['max_revisit_s']:.1f} s, mean "
                      f"{report['mean_revisit_s']:.1f} s, collisions {report['collisions']}")
+        # Shadow and clearance split by phase (autonomy.flight_phase): a take-off from a
+        # shadowed street is not flight in shadow at z, and must not read as a broken rule.
         lines.append(f"{'UAV':>4} {'dist m':>8} {'used Wh':>8} {'harv Wh':>8} {'min Wh':>7} "
-                     f"{'final Wh':>8} {'shadow s':>8} {'min sep m':>9}")
+                     f"{'final Wh':>8} {'shadow@z s':>10} {'shadow tr s':>11} "
+                     f"{'clear@z m':>9} {'clear tr m':>10} {'min sep m':>9}")
         for u in report["uavs"]:
             lines.append(f"{u['id']:>4} {u['distance_m']:8.0f} {u['energy_used_j'] / 3600:8.2f} "
                          f"{u['energy_harvested_j'] / 3600:8.2f} "
                          f"{u['min_battery_j'] / 3600:7.2f} {u['final_energy_j'] / 3600:8.2f} "
-                         f"{u['shadow_time_s']:8.1f} {_fmt(u['min_separation_m'], '.0f'):>9}")
+                         f"{u['shadow_time_at_z_s']:10.1f} {u['shadow_time_transit_s']:11.1f} "
+                         f"{_fmt(u['min_clearance_at_z_m'], '.1f'):>9} "
+                         f"{_fmt(u['min_clearance_transit_m'], '.1f'):>10} "
+                         f"{_fmt(u['min_separation_m'], '.0f'):>9}")
+        lines.append(f"  @z: |up - z| <= {AT_ALTITUDE_TOLERANCE_M:g} m, z = "
+                     f"{scenario.altitude_m:g} m (the mission); tr: transit (ground, take-off, "
+                     f"descent, RTL)")
+        lines.append("  clear: min horizontal distance to a wall of a building at least as tall "
+                     "as the UAV (< 0: inside; -: none)")
         lines.append(f"{'tgt':>4} {'visits':>6} {'revisit s':>9} {'gap w/ ends s':>13}")
         for t in report["targets"]:
             lines.append(f"{t['id']:>4} {t['visits']:6d} {t['revisit_s']:9.1f} "

@@ -39,6 +39,8 @@ import numpy as np
 
 from autonomy.bound import scenario_bound
 from autonomy.coverage import Visit, max_gap_with_ends_s, merge_visits, revisit_time
+from autonomy.flight_phase import (AT_ALTITUDE_TOLERANCE_M, at_altitude, building_clearance_m,
+                                   phase_figures)
 from autonomy.mission import (MERGE_GAP_FACTOR, MissionResult, PlannerStats, TargetSummary,
                               UavSummary, check_time_step, coverage_matrix, report_dict)
 from autonomy.rundir import EventRecord, RunWriter, TargetSample, UavSample, VisitRecord
@@ -51,9 +53,11 @@ from fleet.schema import Claim, TargetState, UavState, VisitEvent
 from sim_bridge.clock import SimClock
 
 DEFAULT_DT_S = 0.25
-# A UAV counts as surveying (Definition 1) only at its survey altitude: on the ground and while
-# climbing the camera footprint is not the paper's.
-ALTITUDE_TOLERANCE_M = 5.0
+# A UAV counts as surveying (Definition 1), and its shadow entries against the no-margin rule,
+# only at its survey altitude (|up - z| within this): on the ground, climbing, or in an RTL
+# above the roofs, the camera footprint is not the paper's and the planner is not flying it.
+# One definition with the reports' "at z" phase, so the two never disagree.
+ALTITUDE_TOLERANCE_M = AT_ALTITUDE_TOLERANCE_M
 # A vehicle silent for this long (wall seconds) no longer holds back the rows: its last values
 # are held (a dead emulator must not freeze the recording).
 SILENT_WALL_S = 1.5
@@ -402,7 +406,7 @@ class FleetRecorder:
         self._coverage(k, t)
 
     def _at_altitude(self, k: int, i: int) -> bool:
-        return self.hist[k, i, 2] >= self.scenario.altitude_m - ALTITUDE_TOLERANCE_M
+        return bool(at_altitude(self.hist[k, i, 2], self.scenario.altitude_m))
 
     def _coverage(self, k: int, t: float) -> None:
         s = self.scenario
@@ -487,14 +491,20 @@ class FleetRecorder:
             sep = np.linalg.norm(xy[:, :, None, :] - xy[:, None, :, :], axis=-1)
             sep[:, np.arange(n_u), np.arange(n_u)] = np.inf
             # Separation matters in the air: two UAVs parked at a shared start are not a risk.
+            # One-sided, unlike the "at z" phase: two UAVs meeting in an RTL above z still count.
             airborne = pos[:, :, 2] >= s.altitude_m - ALTITUDE_TOLERANCE_M
             both = airborne[:, :, None] & airborne[:, None, :]
             sep[~both] = np.inf
             min_sep = sep.min(axis=(0, 2))
         else:
             min_sep = np.full(n_u, np.inf)
+        clearance = building_clearance_m(self.world.polygons, self.world.heights_m,
+                                         pos.reshape(-1, 3)).reshape(rows, n_u)
         out = []
         for i, (spec, v) in enumerate(zip(s.uavs, self.vehicles)):
+            # Take-off, climb, landing and RTL are in the SITL rows: split them from the mission.
+            ph = phase_figures(pos[:, i, 2], hist[:, i, 7] >= 0.5, inside[:, i], clearance[:, i],
+                               s.altitude_m, dt)
             applied = hist[1:, i]
             energy = hist[:, i, 5] if rows else np.array([spec.start_energy_j])
             power = np.array([spec.power.power_w(x) for x in applied[:, 3]]) if rows > 1 else \
@@ -512,7 +522,13 @@ class FleetRecorder:
                 collisions=max(int(entries[:, i].sum()), v.building_hits),
                 time_in_building_s=float(inside[1:, i].sum() * dt),
                 min_separation_m=float(min_sep[i]),
-                planner=PlannerStats()))
+                planner=PlannerStats(),
+                shadow_time_at_z_s=ph.shadow_time_at_z_s,
+                shadow_time_transit_s=ph.shadow_time_transit_s,
+                time_in_building_at_z_s=ph.time_in_building_at_z_s,
+                time_in_building_transit_s=ph.time_in_building_transit_s,
+                min_clearance_at_z_m=ph.min_clearance_at_z_m,
+                min_clearance_transit_m=ph.min_clearance_transit_m))
         return tuple(out)
 
     def report(self, wall_time_s: float, bus_rejections: int) -> dict:

@@ -244,6 +244,85 @@ def test_recorder_flags_a_building_entry_and_a_shadow_entry_from_telemetry():
     assert uavs[0].distance_m == pytest.approx(200.0, rel=1e-6)
 
 
+def test_recorder_counts_a_take_off_through_shadow_as_transit_not_at_z(tmp_path):
+    """UAV 0 takes off from a street in a tower's shadow (sun due south at 60 deg: at its
+    start the shadow reaches up to 33.4 m), then flies south at z into the tower's shadow at z
+    (it reaches 31.8 m north of the tower). The take-off's shadow must be transit, the
+    flight's at z; clearance counts a 10 m shed only on the ground. The rows go to a real run
+    directory, and the split is recomputed from its track file as docs/outputs.md says."""
+    from autonomy.flight_phase import AT_ALTITUDE_TOLERANCE_M
+    from autonomy.rundir import RunWriter
+    from fleet.bus import BusConfig
+    base = small_city(duration_s=50.0)
+    tower = Building("tower", ((300.0, 180.0), (340.0, 180.0), (340.0, 220.0), (300.0, 220.0)),
+                     120.0)
+    shed = Building("shed", ((330.0, 275.0), (340.0, 275.0), (340.0, 285.0), (330.0, 285.0)),
+                    10.0)
+    uavs = (UavSpec(0, Pose(320.0, 270.0, 0.0), battery_capacity_j=20 * 3600.0),
+            UavSpec(1, Pose(400.0, 400.0, 0.0), battery_capacity_j=20 * 3600.0))
+    scenario = Scenario(base.name, base.origin, base.area, base.altitude_m, 50.0, 1, base.sun,
+                        (tower, shed), uavs, base.targets)
+    out = tmp_path / "run"
+    cfg = RecorderConfig(scenario=scenario, out_dir=out, gcs_host="127.0.0.1", gcs_port=0,
+                         bus=BusConfig(Path("unused.json5")), epoch_unix_s=0.0)
+    world = World.from_scenario(scenario)
+
+    def uav0(t: float) -> tuple[float, float, float, float]:
+        """north, up, north velocity: 2 s on the ground, climb at 2.5 m/s to z (t = 28 s),
+        south at 2 m/s to 30 m from the tower's north wall (t = 43 s), hover."""
+        if t < 28.0:
+            return 270.0, min(ALTITUDE_M, max(0.0, 2.5 * (t - 2.0))), 0.0
+        if t < 43.0:
+            return 270.0 - 2.0 * (t - 28.0), ALTITUDE_M, -2.0
+        return 240.0, ALTITUDE_M, 0.0
+
+    with RunWriter(out, scenario_to_dict(scenario), [0, 1], [t.id for t in scenario.targets]) \
+            as writer:
+        rec = FleetRecorder(cfg, writer, world)
+        for k in range(201):
+            t = k * 0.25
+            north, up, v_north = uav0(t)
+            for sysid, (e, n, u, vn) in ((1, (320.0, north, up, v_north)),
+                                         (2, (400.0, 400.0, ALTITUDE_M, 0.0))):
+                lit = world.sunlit_at(e, n, u, t)
+                rec.on_telemetry(gcs.Position(sysid, t, e, n, u, 0.0, vn), time.monotonic())
+                rec.on_telemetry(gcs.Attitude(sysid, t, -math.pi / 2, 0.0), time.monotonic())
+                rec.on_telemetry(gcs.NamedValue(sysid, t, "SUNLIT", 1.0 if lit else 0.0),
+                                 time.monotonic())
+        rec.write_rows_until(50.0)
+        assert rec.rows_written == 201
+        rec.close_open_visits()
+        writer.close()
+        report = rec.report(1.0, 0)
+        writer.finish(report)
+    u0, u1 = report["uavs"]
+    # In shadow on the ground and while climbing below 33.4 m: t = 0.25 .. 15.25 s (61 rows).
+    assert u0["shadow_time_transit_s"] == pytest.approx(15.25, abs=0.3)
+    # At z: from y < 251.8 m (t > 37.1 s) to the end, 13 s.
+    assert u0["shadow_time_at_z_s"] == pytest.approx(13.0, abs=0.3)
+    assert u0["shadow_time_s"] == pytest.approx(u0["shadow_time_at_z_s"]
+                                                + u0["shadow_time_transit_s"])
+    # Only the flight at z is a shadow entry against the no-margin rule; the take-off is not.
+    assert report["sitl"]["shadow_entries"] == [1, 0]
+    # At z only the tower counts: 20 m from its north wall at the end. On the ground the shed
+    # (10 m) is a wall too: hypot(10, 5) from the start.
+    assert u0["min_clearance_at_z_m"] == pytest.approx(20.0, abs=1e-6)
+    assert u0["min_clearance_transit_m"] == pytest.approx(math.hypot(10.0, 5.0), abs=1e-6)
+    assert u0["time_in_building_s"] == u0["time_in_building_at_z_s"] == 0.0
+    # UAV 1 reports z from t = 0 on: no transit sample, so no transit clearance.
+    assert u1["shadow_time_s"] == u1["shadow_time_transit_s"] == 0.0
+    assert u1["min_clearance_transit_m"] is None
+    assert u1["min_clearance_at_z_m"] == pytest.approx(math.hypot(60.0, 180.0), abs=1e-6)
+    # Recomputed from the run directory: tracks/uav-0.csv's z_m and sunlit, dt = 0.25 s.
+    track = read_csv(out / "tracks" / "uav-0.csv")
+    z, lit = np.asarray(track["z_m"])[1:], np.asarray(track["sunlit"])[1:] > 0.5
+    at_z = np.abs(z - ALTITUDE_M) <= AT_ALTITUDE_TOLERANCE_M
+    on_disk = json.loads((out / "report.json").read_text())["uavs"][0]
+    assert on_disk["shadow_time_at_z_s"] == pytest.approx(0.25 * (~lit & at_z).sum())
+    assert on_disk["shadow_time_transit_s"] == pytest.approx(0.25 * (~lit & ~at_z).sum())
+    assert on_disk == u0
+
+
 # ------------------------------------------------------------------ whole fleet, processes
 
 def _check_run_directory(out: Path, scenario: Scenario) -> dict:
@@ -355,6 +434,28 @@ def test_sim_records_the_fleet_and_leaves_nothing_behind(city_file, tmp_path):
         s.bind(("127.0.0.1", int(hub.rsplit(":", 1)[1])))
         s.listen()
     assert "max revisit" in stdout and "recorder" in stdout
+    # Phases: the vehicles take off from the ground (transit) and fly the mission at z; the
+    # only building (30 m) is below z, so it is a wall only on the ground, straight below the
+    # vertical take-off: from (200, 200) and (400, 400) to its corner (700, 700).
+    for uav, u in zip(scenario.uavs, report["uavs"]):
+        assert u["shadow_time_s"] == pytest.approx(u["shadow_time_at_z_s"]
+                                                   + u["shadow_time_transit_s"])
+        assert u["time_in_building_s"] == u["time_in_building_transit_s"] == 0.0
+        assert u["min_clearance_at_z_m"] is None
+        assert u["min_clearance_transit_m"] == pytest.approx(
+            math.hypot(700.0 - uav.start.east_m, 700.0 - uav.start.north_m), abs=0.5)
+    # The table shows them per UAV, in the report's figures.
+    lines = stdout.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.split()[:1] == ["UAV"])
+    assert "shadow@z s" in lines[header] and "shadow tr s" in lines[header]
+    assert "clear@z m" in lines[header] and "clear tr m" in lines[header]
+    for u, line in zip(report["uavs"], lines[header + 1:]):
+        cells = line.split()
+        assert cells[0] == str(u["id"])
+        assert float(cells[6]) == pytest.approx(u["shadow_time_at_z_s"], abs=0.05)
+        assert float(cells[7]) == pytest.approx(u["shadow_time_transit_s"], abs=0.05)
+        assert cells[8] == "-"
+        assert float(cells[9]) == pytest.approx(u["min_clearance_transit_m"], abs=0.05)
 
 
 def test_a_crashing_service_fails_the_run_with_one_line_and_a_valid_partial_directory(
