@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 import shapely
 
-# Within this of z a UAV counts as flying the mission: the emulator's altitude hold lands
-# exactly on z and a real copter's holds within a metre or two, while a climb or descent
-# passes through the band in about 4 s at the 2.5 m/s climb limit.
+# Within this of z a UAV counts as flying the mission: wide enough for an altitude hold's
+# error (the emulator's lands exactly on z), narrow enough that a climb or descent at the
+# 2.5 m/s limit crosses the band in about 4 s. The recorder's 5 m survey band, now shared.
 AT_ALTITUDE_TOLERANCE_M = 5.0
 
 
