@@ -36,6 +36,8 @@ from autonomy.vehicle import UnicycleCommand, VehicleModel, VehicleState, step
 from autonomy.world import World
 
 DEFAULT_DT_S = 0.25
+# Slower than this backwards is a hover's noise, not flying backwards.
+BACKWARD_SPEED_M_S = 0.5
 # A visit stretch ends when a sample is not covered; consecutive covered samples are dt apart,
 # one missed sample makes a 2 dt gap. Merging at 1.5 dt sits safely between the two whatever
 # the rounding of the sample times.
@@ -140,6 +142,7 @@ class UavSummary:
     time_in_building_transit_s: float
     min_clearance_at_z_m: float    # horizontal, to walls of buildings at least as tall as
     min_clearance_transit_m: float  # the UAV; < 0 inside one; inf: no such sample or building
+    backward_time_s: float = 0.0   # flown at negative speed (the paper's back-up turns)
 
 
 @dataclass(frozen=True)
@@ -358,7 +361,9 @@ def _uav_summaries(specs: Sequence[UavSpec], hist: np.ndarray, dt_s: float, worl
         time_in_building_at_z_s=phases[i].time_in_building_at_z_s,
         time_in_building_transit_s=phases[i].time_in_building_transit_s,
         min_clearance_at_z_m=phases[i].min_clearance_at_z_m,
-        min_clearance_transit_m=phases[i].min_clearance_transit_m)
+        min_clearance_transit_m=phases[i].min_clearance_transit_m,
+        backward_time_s=float((applied[:, i, _H["speed_m_s"]] < -BACKWARD_SPEED_M_S).sum()
+                              * dt_s))
         for i, spec in enumerate(specs))
 
 
@@ -449,6 +454,9 @@ def report_dict(result: MissionResult, *, scenario_file: str | None = None,
             "time_in_building_transit_s": u.time_in_building_transit_s,
             "min_clearance_at_z_m": finite_or_none(u.min_clearance_at_z_m),
             "min_clearance_transit_m": finite_or_none(u.min_clearance_transit_m),
+            "backward_time_s": u.backward_time_s,
+            "backward_share": (u.backward_time_s / result.duration_s
+                               if result.duration_s > 0 else 0.0),
             "min_separation_m": finite_or_none(u.min_separation_m),
             "plans": u.planner.plans,
             "plan_failures": u.planner.failures,

@@ -378,14 +378,24 @@ class Controls:
     b: np.ndarray
     dtheta: np.ndarray
     dt_s: float = 1.0
+    # Metres added to a control's distance to the sample when `steer` compares them: > 0 for
+    # backing up, so the tree flies forward unless a reverse step gains more than this.
+    penalty_m: np.ndarray | None = None
     _samples: dict = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
-    def build(cls, speed_m_s: float, max_yaw_rate_rad_s: float, dt_s: float) -> "Controls":
+    def build(cls, speed_m_s: float, max_yaw_rate_rad_s: float, dt_s: float,
+              reverse_penalty_m: float = 0.0) -> "Controls":
         v = np.repeat([speed_m_s, -speed_m_s], len(TURN_FRACTIONS))
         w = np.tile(np.array(TURN_FRACTIONS) * max_yaw_rate_rad_s, 2)
         a, b = arc_coefficients(v, w, dt_s)
-        return cls(v, w, a, b, w * dt_s, dt_s)
+        penalty = np.where(v < 0.0, float(reverse_penalty_m), 0.0) if reverse_penalty_m else None
+        return cls(v, w, a, b, w * dt_s, dt_s, penalty)
+
+    def cost(self, d2: np.ndarray) -> np.ndarray:
+        """What `steer` minimises over the controls (last axis): the squared distance, or,
+        with a reverse penalty, the distance plus the penalty."""
+        return d2 if self.penalty_m is None else np.sqrt(d2) + self.penalty_m
 
     def samples(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """(C, n) arc offsets of each control at n evenly spaced times over one step."""
@@ -405,7 +415,7 @@ def steer(x: np.ndarray, y: np.ndarray, th: np.ndarray, toward: np.ndarray,
     ex = x[:, None] + controls.a * c + controls.b * s_
     ey = y[:, None] + controls.a * s_ - controls.b * c
     d2 = (ex - toward[:, 0:1]) ** 2 + (ey - toward[:, 1:2]) ** 2
-    best = np.argmin(d2, axis=1)
+    best = np.argmin(controls.cost(d2), axis=1)
     rows = np.arange(len(x))
     return best, ex[rows, best], ey[rows, best], th + controls.dtheta[best]
 
@@ -483,7 +493,8 @@ def plan_intercepts(start: VehicleState, targets: Sequence[Trajectory], world,
     max_k = max(1, int(math.floor(settings.horizon_s / dt + 1e-9)))
     v_cmd = float(speed_m_s) if speed_m_s is not None else cruise_speed_m_s(model, settings)
     v_cmd = min(abs(v_cmd), model.max_speed_m_s)
-    controls = Controls.build(v_cmd, model.max_yaw_rate_rad_s, dt)
+    controls = Controls.build(v_cmd, model.max_yaw_rate_rad_s, dt,
+                              settings.reverse_penalty_m)
     share = SHARED_TREE_BUDGET if n_t > 1 else 1.0
     node_budget = max(2, int(settings.max_nodes * share))
     deadline_s = settings.deadline_s * max(1, n_t)
@@ -635,6 +646,8 @@ def _connect(tree: _Tree, parent: int, goal: _Goal, controls: Controls, dt: floa
     prev = parent
     close_for = 0
     table = list(zip(controls.a.tolist(), controls.b.tolist(), controls.dtheta.tolist()))
+    penalty = (controls.penalty_m.tolist() if controls.penalty_m is not None
+               else [0.0] * len(table))
     r2 = radius_m * radius_m
     while budget > 0 and not tree.full:
         n = min(CONNECT_CHUNK, budget, tree.limit - tree.n)
@@ -643,13 +656,14 @@ def _connect(tree: _Tree, parent: int, goal: _Goal, controls: Controls, dt: floa
         for j in range(n):
             c, s_ = math.cos(th), math.sin(th)
             qx, qy = q[j]
-            best_d2, best_i = math.inf, 0
+            best_cost, best_d2, best_i = math.inf, math.inf, 0
             for i, (a, b, _) in enumerate(table):
                 dx = x + a * c + b * s_ - qx
                 dy = y + a * s_ - b * c - qy
                 d2 = dx * dx + dy * dy
-                if d2 < best_d2:
-                    best_d2, best_i = d2, i
+                cost = d2 if not penalty[i] else (math.sqrt(d2) + penalty[i]) ** 2
+                if cost < best_cost:
+                    best_cost, best_d2, best_i = cost, d2, i
             rx.append(x), ry.append(y), rth.append(th), rc.append(best_i)
             a, b, dth = table[best_i]
             x, y, th = x + a * c + b * s_, y + a * s_ - b * c, th + dth

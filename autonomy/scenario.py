@@ -158,6 +158,10 @@ class PlannerSettings:
     # Beyond the paper's timing (autonomy.ahead): the decision that follows a visit is made
     # while flying toward it, from the plan's end; false decides at the survey, as the paper.
     plan_ahead: bool = True
+    # Beyond the paper: Alg. 1's steer and pursuit take a reverse step (the paper's negative
+    # speed, "for some sharp turns") only when it ends this much closer than the best forward
+    # one; 0 treats +v and -v alike, as the paper's control set does.
+    reverse_penalty_m: float = 5.0
 
 
 @dataclass(frozen=True)

@@ -60,6 +60,7 @@ PLANNER_BOUNDS: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "rollout_depth": (1, 4, False, False),
     "rollout_detour": (1.0, 10.0, False, False),
     "target_fix_period_s": (0.0, 86400.0, False, False),
+    "reverse_penalty_m": (0.0, 1000.0, False, False),
 }
 
 MAX_AREA_COORD_M = 50_000.0     # |corner| bound: farther, the flat local frame is too coarse
