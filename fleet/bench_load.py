@@ -114,7 +114,7 @@ def _monitor(out: Path, end_s: float, done: threading.Event, result: dict,
              sample_every_s: float, progress) -> None:
     """In a thread while the launcher runs: observer bus on the run's hub, RSS samples."""
     from fleet.bus import BusConfig, FleetBus, Handlers, ObserverRole
-    from sim_bridge.clock import SimClock
+    from autonomy.clock import SimClock
 
     run_json = out / "sitl" / "run.json"
     while not run_json.exists():

@@ -48,7 +48,7 @@ from autonomy.world import World
 from fleet import mavlink_gcs as gcs
 from fleet.bus import BusConfig, FleetBus, Handlers, ObserverRole
 from fleet.schema import Claim, TargetState, UavState, VisitEvent
-from sim_bridge.clock import SimClock
+from autonomy.clock import SimClock
 
 DEFAULT_DT_S = 0.25
 # A UAV counts as surveying (Definition 1) only at its survey altitude: on the ground and while

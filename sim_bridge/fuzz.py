@@ -1,7 +1,7 @@
 """MAVLink fuzz driver for both endpoints, in process (no sockets): the emulator's input path
 (sim_bridge.mavlink_codec.Decoder -> Autopilot.handle -> the physics tick) and the onboard
-service's autopilot-link input path (MavlinkLink.decode -> the reported state -> the
-controller's setpoint).
+service's autopilot-link input path (MavlinkLink.decode -> Session.handle, the service's
+reported state -> the controller's setpoint).
 
     python -m sim_bridge.fuzz --frames 1000000 [--endpoint emulator|service|both] [--seed S]
 
@@ -244,7 +244,7 @@ class EmulatorEndpoint:
     inputs = EMULATOR_INPUT
 
     def __init__(self, tick_every: int = 20) -> None:
-        from sim_bridge.clock import SimClock
+        from autonomy.clock import SimClock
         from sim_bridge.emulator import EmulatorConfig, Emulator
         from sim_bridge.mavlink_codec import Decoder, Encoder
         config = EmulatorConfig(uav_id=0, sysid=EMULATOR_SYSID, scenario=fuzz_scenario(),
@@ -318,33 +318,53 @@ class EmulatorEndpoint:
 
 
 class ServiceEndpoint:
-    """The service's autopilot-link input path: MavlinkLink.decode, the reported state the
-    service keeps (as Service._handle does) and the controller's setpoint from it."""
+    """The service's autopilot-link input path: MavlinkLink.decode, the service's own
+    Session.handle (the reported state it keeps) and the controller's setpoint from it."""
 
     name = "service"
     inputs = SERVICE_INPUT
 
     def __init__(self) -> None:
+        import threading
+        from pathlib import Path
+
         from autonomy.onboard import controller
-        from autonomy.onboard.config import ControlSettings
+        from autonomy.onboard.config import OnboardConfig, ZenohSettings
+        from autonomy.onboard.log import EventLog, Level
         from autonomy.onboard.mavlink_link import MavlinkLink
+        from autonomy.onboard.notify import Notifier
         from autonomy.onboard.service import vehicle_model
+        from autonomy.onboard.session import Session
         from autonomy.vehicle import UnicycleCommand
         scenario = fuzz_scenario()
-        self.link = MavlinkLink("udpin:127.0.0.1:0", scenario.origin,
+        config = OnboardConfig(0, scenario, "udpin:127.0.0.1:0", ZenohSettings(Path("-")))
+        self.link = MavlinkLink(config.mavlink_url, scenario.origin,
                                 companion_compid=SERVICE_COMPID)
         self.link.autopilot_sysid = EMULATOR_SYSID
+        # Warnings only: a fuzzed STATUSTEXT is logged at info, a million times.
+        self.session = Session(config, self.link, now_s=lambda: self.t_s,
+                               wall_s=lambda: self.t_s, log=EventLog(Level.WARNING),
+                               notifier=Notifier(environ={}), stop=threading.Event())
         self.model = vehicle_model(scenario.uavs[0])
-        self.settings = ControlSettings()
+        self.settings = config.control
         self.controller = controller
         self.fallback = UnicycleCommand(self.model.max_speed_m_s, 0.1)
-        self.altitude_m = scenario.altitude_m
-        self.position = None
-        self.attitude = None
-        self.battery_pct: float | None = None
+        self.altitude_m = config.altitude_m
         self.setpoint = None
         self.t_s = 0.0
         self.bad: list[str] = []
+
+    @property
+    def position(self):
+        return self.session.position
+
+    @property
+    def attitude(self):
+        return self.session.attitude
+
+    @property
+    def battery_pct(self) -> float | None:
+        return self.session.battery_pct
 
     def close(self) -> None:
         self.link.close()
@@ -353,24 +373,17 @@ class ServiceEndpoint:
         return FrameFactory(rng, self.inputs, EMULATOR_SYSID, 1, 1)
 
     def feed(self, frame: bytes) -> None:
-        from autonomy.onboard.mavlink_link import (AttitudeReport, BatteryReport,
-                                                   PositionReport)
         self.t_s += 0.01
         for msg in self.link.decode(frame, True):
-            if isinstance(msg, PositionReport):
-                self.position = msg
-            elif isinstance(msg, AttitudeReport):
-                self.attitude = msg
-            elif isinstance(msg, BatteryReport) and msg.remaining_pct is not None:
-                self.battery_pct = msg.remaining_pct
+            self.session.handle(msg)
             self.bad += _bad_numbers(msg, type(msg).__name__)
-        if self.position is not None:
-            p = self.position
-            heading = self.attitude.heading_rad if self.attitude is not None else 0.0
-            self.setpoint = self.controller.setpoint(self.t_s, p.east_m, p.north_m, p.up_m,
-                                                     heading, None, self.fallback,
-                                                     self.altitude_m, self.model,
-                                                     self.settings)
+        rep = self.session.reported
+        self.bad += _bad_numbers(rep, "reported")
+        if rep is not None:
+            self.setpoint = self.controller.setpoint(self.t_s, rep.east_m, rep.north_m,
+                                                     rep.up_m, rep.heading_rad, None,
+                                                     self.fallback, self.altitude_m,
+                                                     self.model, self.settings)
 
     def step(self) -> None:
         """The service has no tick: the setpoint is computed in feed()."""

@@ -1,0 +1,189 @@
+"""The planner thread: runs the navigator (Alg. 2/3, docs/planner.md) on snapshots of the
+vehicle and the fleet, and leaves its guidance in a GuidanceSlot for the control loop.
+
+Its whole interface with the rest of the service is the constructor's arguments (where the
+snapshots come from, where guidance goes) and start / pause / join. It owns the Navigator:
+nothing else calls it while the thread runs.
+
+Planning latency: a decision can take a good part of a second of wall time, which at a SITL
+speed-up of K is K times more of vehicle time. The planner therefore plans from the reported
+state predicted `lead` seconds ahead (the current setpoint held), with `lead` the recent
+worst duration of that kind of update; a new guidance takes over at the time it was planned
+for. Setpoints keep flowing meanwhile, so their gaps stay far below GUID_TIMEOUT.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import threading
+import time
+from collections import deque
+from typing import Callable, Protocol
+
+from autonomy.mission import DEFAULT_DT_S
+from autonomy.navigator import FleetView, Mode, Navigator, PeerView, TargetView
+from autonomy.onboard.config import OnboardConfig
+from autonomy.onboard.log import EventLog
+from autonomy.onboard.state import Guidance, GuidanceSlot, Reported
+from autonomy.vehicle import UnicycleCommand, VehicleState, move
+
+LEAD_WINDOW = 8                  # updates the planning lead is estimated over
+LEAD_MARGIN = 1.5
+PLANNER_PERIOD_S = DEFAULT_DT_S  # navigator updates (vehicle s), as in `sunpatrol simulate`
+VISIT_PUBLISH_PERIOD_S = 1.0     # how often a peer republishes a visit going on (sim s)
+
+
+class FleetSource(Protocol):
+    """The fleet as the planner reads it (FleetParticipant is the one in the service)."""
+
+    def attached(self) -> bool: ...                       # on the bus: the rest can answer
+    def last_visit_ends(self) -> dict[int, float]: ...    # target -> latest visit end (ledger)
+    def open_visit_ids(self) -> set[int]: ...             # targets under our camera now
+    def live_claims(self) -> dict[int, int | None]: ...   # live UAV -> claimed target
+    def peers(self, t_s: float) -> tuple[PeerView, ...]: ...
+    def targets(self, t_s: float) -> list[TargetView]: ...
+
+
+class PlannerWorker:
+    """`vehicle()` returns (the last reported state or None, the command last sent)."""
+
+    def __init__(self, config: OnboardConfig, navigator: Navigator, *,
+                 vehicle: Callable[[], tuple[Reported | None, UnicycleCommand]],
+                 fleet: FleetSource, slot: GuidanceSlot, now_s: Callable[[], float],
+                 wall_s: Callable[[], float], log: EventLog, stop: threading.Event,
+                 beat: Callable[[], None]) -> None:
+        self.config = config
+        self.navigator = navigator
+        self.vehicle = vehicle
+        self.fleet = fleet
+        self.slot = slot
+        self.now_s = now_s
+        self.wall_s = wall_s
+        self.log = log
+        self.stop = stop
+        self.beat = beat                  # the watchdog's "planner made progress"
+        self._thread: threading.Thread | None = None
+        self._run = threading.Event()
+        self._durations = {True: deque(maxlen=LEAD_WINDOW), False: deque(maxlen=LEAD_WINDOW)}
+        self.updates = 0
+        self._last_t_nav = -math.inf
+
+    # ------------------------------------------------------------------ the service's calls
+    def start(self) -> None:
+        """Plan (again): the thread is started the first time."""
+        self._run.set()
+        if self._thread is None or not self._thread.is_alive():
+            self._thread = threading.Thread(target=self._loop, name="planner", daemon=True)
+            self._thread.start()
+
+    def pause(self) -> None:
+        """Stop planning (the thread idles, still beating the watchdog)."""
+        self._run.clear()
+
+    def join(self, timeout_s: float) -> None:
+        """After `stop` was set."""
+        self._run.clear()
+        if self._thread is not None:
+            self._thread.join(timeout=timeout_s)
+
+    # ------------------------------------------------------------------ the thread
+    def _loop(self) -> None:
+        # The in-process simulator's navigator step (mission.DEFAULT_DT_S), not the setpoint
+        # period: updating 2.5x as often bought no decision quality and took the GIL from the
+        # control loop (10 services at x5: 50 updates per wall second each).
+        period_s = max(1.0 / self.config.control.setpoint_hz, PLANNER_PERIOD_S)
+        while not self.stop.is_set():
+            if not self._run.is_set():
+                self.beat()
+                time.sleep(0.02)
+                continue
+            try:
+                self.plan_once()
+            except Exception as exc:  # noqa: BLE001 - a planner bug must not kill the flight
+                self.log.error("planner_error", error=f"{type(exc).__name__}: {exc}")
+                time.sleep(0.5)
+            self.beat()
+            time.sleep(max(0.002, period_s / self.config.speedup))
+
+    def _lead_s(self, deciding: bool) -> float:
+        c = self.config.control
+        recent = self._durations[deciding]
+        # The median, not the worst: decisions are rare (a dozen a mission), so one slow one (the
+        # first, a GC pause, a loaded core) would otherwise set a lead the vehicle spends
+        # hovering at every later decision (15 s each at x20, measured). A decision that
+        # overruns its lead starts its plan that much late: the tracker then trails the plan by
+        # a few metres, and the replan triggers cover worse.
+        worst = statistics.median(recent) if recent else (0.7 if deciding else 0.05)
+        lead = LEAD_MARGIN * worst * self.config.speedup
+        return min(c.planning_lead_max_s, max(c.planning_lead_min_s if deciding else 0.0,
+                                              lead))
+
+    def _decides_now(self, last: dict[int, float], t_nav: float) -> bool:
+        """Will this update run a decision (all candidates' plans)? DECIDE, a FALLBACK retry
+        that is due, or a PURSUE whose NN has just been surveyed."""
+        st = self.navigator.state
+        if st.mode is Mode.DECIDE:
+            return True
+        if st.mode is Mode.FALLBACK:
+            return t_nav >= st.retry_at_s
+        if st.mode is Mode.PURSUE and st.nn is not None:
+            seen = last.get(st.nn)
+            if st.plan is None or (seen is not None and seen >= st.chosen_at_s):
+                return True
+            # A smaller id claims our NN too: the navigator will give it up and choose again.
+            return any(target == st.nn and uid < self.config.uav_id
+                       for uid, target in self.fleet.live_claims().items())
+        return False
+
+    def plan_once(self) -> None:
+        """One navigator update; guidance into the slot."""
+        rep, cmd = self.vehicle()
+        if rep is None or not self.fleet.attached():
+            return
+        last = self.fleet.last_visit_ends()
+        now = self.now_s()
+        # Under surveillance right now (ours, or a peer's visit still being republished):
+        # seen at the decision time, as the in-process simulator's shared view says. Without
+        # this the navigator keeps choosing the target under its own camera (L = 0) and hovers.
+        watching = self.fleet.open_visit_ids() | {
+            tid for tid, end in last.items() if end >= now - 1.5 * VISIT_PUBLISH_PERIOD_S}
+        last.update({tid: now for tid in watching})
+        deciding = self._decides_now(last, max(now + self._lead_s(True), self._last_t_nav))
+        lead = self._lead_s(deciding)
+        # Never back in time: a plan made for t_nav must not be judged at an earlier time.
+        t_nav = max(now + lead, self._last_t_nav)
+        self._last_t_nav = t_nav
+        last.update({tid: t_nav for tid in watching})
+        st = self.navigator.state
+        if deciding:
+            # Hover while deciding: the start the plans are made from is then where the
+            # vehicle really is when they take over, however long the decision takes.
+            # No claim while choosing: the old NN is surveyed or yielded.
+            self.slot.hold(Guidance(now, None, UnicycleCommand(), st.mode, st.nn, None, None))
+            own = VehicleState(t_s=t_nav, east_m=rep.east_m, north_m=rep.north_m,
+                               up_m=self.config.altitude_m, heading_rad=rep.heading_rad)
+        else:
+            dt = max(0.0, t_nav - rep.t_s)
+            x, y, h = move(rep.east_m, rep.north_m, rep.heading_rad, cmd.speed_m_s,
+                           cmd.yaw_rate_rad_s, dt)
+            own = VehicleState(t_s=t_nav, east_m=x, north_m=y, up_m=self.config.altitude_m,
+                               heading_rad=h, speed_m_s=cmd.speed_m_s,
+                               yaw_rate_rad_s=cmd.yaw_rate_rad_s)
+        targets = self.fleet.targets(t_nav)
+        began = self.wall_s()
+        out = self.navigator.update(t_nav, own, FleetView(self.fleet.peers(t_nav), last),
+                                    targets)
+        took = self.wall_s() - began
+        planned = any(e.kind.value in ("chose", "replanned", "plan_failed") for e in out.events)
+        self._durations[planned or deciding].append(took)
+        self.updates += 1
+        st = self.navigator.state
+        plan = st.plan if st.mode is Mode.PURSUE else None
+        claim = self.navigator.claim
+        intercept = st.plan.intercept_t_s if (claim is not None and st.plan) else None
+        self.slot.offer(Guidance(t_nav, plan, out.command, out.mode, out.nn, claim,
+                                 intercept if intercept is not None else t_nav))
+        for e in out.events:
+            self.log.info("nav_" + e.kind.value, t_s=e.t_s, target=e.target_id,
+                          detail=e.detail, took_wall_s=took, lead_s=lead)
