@@ -354,18 +354,6 @@ class ServiceEndpoint:
         self.t_s = 0.0
         self.bad: list[str] = []
 
-    @property
-    def position(self):
-        return self.session.position
-
-    @property
-    def attitude(self):
-        return self.session.attitude
-
-    @property
-    def battery_pct(self) -> float | None:
-        return self.session.battery_pct
-
     def close(self) -> None:
         self.link.close()
 
@@ -399,14 +387,14 @@ class ServiceEndpoint:
                 out.append(f"setpoint yaw rate above Omega_max: {sp}")
             if abs(sp.climb_m_s) > m.max_climb_rate_m_s + LIMIT_EPS:
                 out.append(f"setpoint climb above limit: {sp}")
-        if self.position is not None:
-            p = self.position
-            if max(abs(p.east_m), abs(p.north_m)) > 1e7 or not -1e4 <= p.up_m <= 1e5:
-                out.append(f"reported position out of the world: {p}")
-        if self.attitude is not None and not -math.pi <= self.attitude.heading_rad <= math.pi:
-            out.append(f"heading out of [-pi, pi]: {self.attitude}")
-        if self.battery_pct is not None and not 0.0 <= self.battery_pct <= 100.0:
-            out.append(f"battery {self.battery_pct} % outside [0, 100]")
+        p, a, pct = self.session.position, self.session.attitude, self.session.battery_pct
+        if p is not None and (max(abs(p.east_m), abs(p.north_m)) > 1e7
+                              or not -1e4 <= p.up_m <= 1e5):
+            out.append(f"reported position out of the world: {p}")
+        if a is not None and not -math.pi <= a.heading_rad <= math.pi:
+            out.append(f"heading out of [-pi, pi]: {a}")
+        if pct is not None and not 0.0 <= pct <= 100.0:
+            out.append(f"battery {pct} % outside [0, 100]")
         return out
 
 
