@@ -18,14 +18,13 @@ from autonomy.choice import partition
 from autonomy.navigator import PeerView, TargetView
 from autonomy.onboard.config import OnboardConfig
 from autonomy.onboard.log import EventLog
-from autonomy.onboard.state import Guidance, Reported, VehicleStatus
+from autonomy.onboard.state import (AIRBORNE_M, VISIT_PUBLISH_PERIOD_S, Guidance, Reported,
+                                    VehicleStatus)
 from autonomy.onboard.store import LoadedState
 from autonomy.trajectory import Trajectory
 from autonomy.vehicle import VehicleModel
 from autonomy.world import World
 
-AIRBORNE_M = 1.0                 # reported height above which the vehicle is flying
-VISIT_PUBLISH_PERIOD_S = 1.0     # a visit going on is republished this often (sim s)
 PEER_EXTRAPOLATE_MAX_S = 5.0
 
 

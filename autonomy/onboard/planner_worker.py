@@ -25,13 +25,12 @@ from autonomy.mission import DEFAULT_DT_S
 from autonomy.navigator import FleetView, Mode, Navigator, PeerView, TargetView
 from autonomy.onboard.config import OnboardConfig
 from autonomy.onboard.log import EventLog
-from autonomy.onboard.state import Guidance, GuidanceSlot, Reported
+from autonomy.onboard.state import VISIT_PUBLISH_PERIOD_S, Guidance, GuidanceSlot, Reported
 from autonomy.vehicle import UnicycleCommand, VehicleState, move
 
 LEAD_WINDOW = 8                  # updates the planning lead is estimated over
 LEAD_MARGIN = 1.5
 PLANNER_PERIOD_S = DEFAULT_DT_S  # navigator updates (vehicle s), as in `sunpatrol simulate`
-VISIT_PUBLISH_PERIOD_S = 1.0     # how often a peer republishes a visit going on (sim s)
 
 
 class FleetSource(Protocol):

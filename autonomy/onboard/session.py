@@ -22,9 +22,8 @@ from autonomy.onboard.mavlink_link import (AttitudeReport, AutopilotHeartbeat, B
                                            PositionReport, Result, StatusText, Stream,
                                            SunlitReport)
 from autonomy.onboard.notify import Notifier
-from autonomy.onboard.state import Reported, VehicleStatus
+from autonomy.onboard.state import AIRBORNE_M, Reported, VehicleStatus
 
-AIRBORNE_M = 1.0                 # reported height above which the vehicle is flying
 TAKEOFF_REACHED_FRACTION = 0.95  # of the mission altitude
 OVERRIDE_GRACE_S = 2.5          # vehicle seconds out of GUIDED (> a heartbeat period) = override
 

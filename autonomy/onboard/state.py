@@ -11,6 +11,9 @@ from autonomy.navigator import Mode
 from autonomy.rrt import InterceptPlan
 from autonomy.vehicle import UnicycleCommand
 
+AIRBORNE_M = 1.0                 # reported height above which the vehicle is flying
+VISIT_PUBLISH_PERIOD_S = 1.0     # a visit going on is republished this often (sim s)
+
 
 @dataclass(frozen=True)
 class Reported:
