@@ -92,7 +92,8 @@ def main(config: EvaluateConfig) -> int:
     from autonomy.evaluate import evaluate, format_table, jobs_for, summarise, summary_json
     from autonomy.mission import check_time_step
     from autonomy.progress import Progress
-    from autonomy.scenario_load import load_scenario, parse_override, with_overrides
+    from autonomy.scenario_load import (check_mission_size, load_scenario, parse_override,
+                                        with_overrides)
 
     overrides = dict(parse_override(o) for o in config.overrides)
     variants = _variants(config.vary)
@@ -106,6 +107,7 @@ def main(config: EvaluateConfig) -> int:
             check_time_step(scenario.duration_s, config.dt_s)
         except ValueError as exc:
             raise UserError(f"{path}: --dt: {exc}") from exc
+        check_mission_size(scenario, config.dt_s, file=str(path), option="--dt")
         bounds[str(path)] = scenario_bound(scenario).bound_s
     jobs = jobs_for(config.scenario_paths, config.seeds, config.policies, config.dt_s,
                     overrides=overrides, variants=variants)

@@ -55,7 +55,7 @@ def main(config: SimulateConfig) -> int:
     from autonomy.mission import NavigatorPilots, check_time_step, report_dict, simulate
     from autonomy.progress import Progress
     from autonomy.rundir import RunWriter
-    from autonomy.scenario_load import load_scenario, scenario_to_dict
+    from autonomy.scenario_load import check_mission_size, load_scenario, scenario_to_dict
     from autonomy.world import World
 
     scenario = load_scenario(config.scenario_path)
@@ -63,6 +63,8 @@ def main(config: SimulateConfig) -> int:
         check_time_step(scenario.duration_s, config.dt_s)
     except ValueError as exc:
         raise UserError(f"--dt: {exc}") from exc
+    # The loader checked the mission's arrays at the default tick; a finer --dt makes more.
+    check_mission_size(scenario, config.dt_s, file=str(config.scenario_path), option="--dt")
     seed = scenario.seed if config.seed is None else config.seed
     planner = scenario.planner
     if config.policy is not None:

@@ -42,6 +42,9 @@ _ARC_CACHE_SIZE = 256
 _GRIDS_KEPT = 8
 # Extra growth so a cell centre within float rounding of the grown boundary is never free.
 _HAIR_M = 1e-6
+# Grid cell side (m) every planner uses (navigator, simulator); the scenario loader bounds
+# D's area in these cells (autonomy.scenario_load.MAX_PLAN_GRID_CELLS).
+DEFAULT_CELL_M = 1.0
 
 
 # Bump when the grid's meaning changes (cell layout, margins, rasterisation): old cached grids
@@ -80,7 +83,7 @@ class _Grid:
 class GridMotionCheck:
     """A `autonomy.rrt.MotionCheck` backed by conservative grids of one world (see module)."""
 
-    def __init__(self, world, cell_m: float = 1.0, spacing_m: float = 1.0, *,
+    def __init__(self, world, cell_m: float = DEFAULT_CELL_M, spacing_m: float = 1.0, *,
                  shadows: bool = True, shadow_margin_m: float = 0.0,
                  grid_source: GridSource | None = None) -> None:
         """`shadows=False`: buildings and D only (for plans that may cross shadow when the

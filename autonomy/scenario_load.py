@@ -69,6 +69,67 @@ MIN_SUN_ELEVATION_DEG = 1.0
 MAX_SUN_UPDATES = 100_000       # each is a solar-position and a shadow computation
 MAX_FILE_BYTES = 64 * 2**20     # 10^5 inline buildings fit; the whole file is held in memory
 
+# --- limits across fields ------------------------------------------------------------------
+# Each field's own bound says nothing about the products of fields that the code allocates
+# (`planner: {step_s: 1e-9}` is in range, and a plan then asked numpy for 1.46 TiB). Each
+# limit below protects one allocation, named with its rough cost at the limit; they are
+# checked by `_check_limits` (every command loads scenarios here) and listed in
+# docs/scenario.md, "Limits across fields". Bytes per item were measured on the shipped
+# scenarios (tracemalloc peaks) or counted from the array shapes.
+
+# Time steps of one plan: planner.horizon_s / planner.step_s, times planner.rollout_depth for
+# the rollout policies (their look-ahead spans depth horizons). Alg. 1
+# (autonomy.rrt.plan_intercepts) allocates np.arange(steps + 1) and, per target, its predicted
+# positions at every step (~40 B per step and target, 8 B of it shared); position_only
+# predictions (autonomy.predict) and the rollout look-ahead (autonomy.choice) ~16-24 B more.
+# At the limit: ~40-80 MB per target and plan.
+MAX_HORIZON_STEPS = 1_000_000
+# Plan steps x targets (at least 1): every decision predicts every candidate target over the
+# horizon, ~40-80 B per step and target (see above). At the limit: ~0.2-0.3 GB per decision.
+MAX_HORIZON_TARGET_STEPS = 4_000_000
+# Cells of one planning grid: area of D / DEFAULT_CELL_M^2 (autonomy.plan_grid, 1 m cells),
+# built per sun state: ~37 B per cell at the peak of a build (measured: meshgrid, rasterised
+# masks), 1 B per cell for each grid kept (up to 8 per motion check, 2 checks per planner).
+# At the limit (16 km^2, e.g. 4 km x 4 km): ~0.6 GB while building, 16 MB per kept grid.
+MAX_PLAN_GRID_CELLS = 16_000_000
+# The mission's time grid: T / dt + 1 ticks, at dt = `MISSION_DT_S` (the default tick of
+# `simulate` / `evaluate` and the recorder's row period; `--dt` below it is checked against
+# the same limits by those commands): t_grid, 8 B per tick.
+MISSION_DT_S = 0.25
+MAX_MISSION_TICKS = 10_000_000
+# Ticks x (UAVs + targets): the per-tick history of autonomy.mission.simulate (UAV states,
+# 64 B per UAV and tick, plus ~40 B of copies in the summaries; target positions and
+# coverage, ~20 B per target and tick, ~40 B while built) and of fleet.recorder (the same
+# row arrays). At the limit: ~1 GB.
+MAX_MISSION_SAMPLES = 10_000_000
+# Ticks x UAVs x (UAVs - 1): the pairwise separation array of the mission summary
+# (autonomy.mission._uav_summaries: (ticks, U, U, 2) differences and their norms, ~24 B per
+# pair and tick). At the limit: ~0.5 GB.
+MAX_MISSION_UAV_PAIR_SAMPLES = 20_000_000
+# UAVs x targets: the coverage matrix of every tick (autonomy.mission.coverage_matrix:
+# (U, N, 2) differences, distances and masks, ~25 B per pair) and the open-visit matrix.
+# At the limit: ~25 MB per tick (each tick also tests LoS for the pairs in range).
+MAX_COVERAGE_PAIRS = 1_000_000
+# Waypoints of one target: its Trajectory arrays (24 B each) and Waypoint objects (~200 B),
+# and the lower bound (autonomy.bound) rebuilds the polylines inside every sampled window.
+# At the limit: ~25 MB per target.
+MAX_WAYPOINTS_PER_TARGET = 100_000
+# All targets' waypoints together (same costs): at the limit ~0.25 GB.
+MAX_WAYPOINTS = 1_000_000
+# Waypoints of one target inside one planner horizon (an open window of horizon_s): the
+# target emulator of `sunpatrol sim` publishes them with the two window ends as one zenoh
+# target state, which must fit the codec's 64 KiB payload (fleet.codec.MAX_PAYLOAD_BYTES:
+# at most ~57.7 B per point with the longest numbers, so 900 + 2 points: ~52 KB).
+MAX_WAYPOINTS_PER_HORIZON = 900
+# Buildings: the World keeps each as a shapely polygon (prepared), prism edge arrays and the
+# grown obstacle union, ~1.7 KB per small building (measured: 66 MB for 40 000); `check` and
+# the LoS index build cost ~1.2 ms each. At the limit: ~0.2 GB, ~2 min to check.
+MAX_BUILDINGS = 100_000
+# Footprint and hole vertices of all buildings: 72 B per edge in each PrismSet (buildings,
+# obstacles, each cached shadow set: up to 64) plus shapely's coordinates. At the limit:
+# ~0.1 GB per prism set.
+MAX_BUILDING_VERTICES = 1_000_000
+
 
 # --- YAML with the errors people actually make ---------------------------------------------
 
@@ -545,8 +606,10 @@ def _waypoint(ctx: _Ctx, value: Any, path: str) -> Waypoint:
 def _target(ctx: _Ctx, value: Any, path: str, area: Area) -> TargetSpec:
     m = _mapping(ctx, value, path, ("id", "waypoints"), ("id", "waypoints"))
     wpath = _join(path, "waypoints")
-    wps = tuple(_waypoint(ctx, w, _join(wpath, i))
-                for i, w in enumerate(_list(ctx, m["waypoints"], wpath, min_len=1)))
+    raw = _list(ctx, m["waypoints"], wpath, min_len=1)
+    _count_limit(ctx, raw, wpath, "waypoints", MAX_WAYPOINTS_PER_TARGET,
+                 "MAX_WAYPOINTS_PER_TARGET")
+    wps = tuple(_waypoint(ctx, w, _join(wpath, i)) for i, w in enumerate(raw))
     for i, (a, b) in enumerate(zip(wps, wps[1:]), start=1):
         if b.t_s <= a.t_s:
             raise ctx.error(_join(wpath, i), f"waypoint times must increase: {b.t_s:g} s after "
@@ -656,6 +719,121 @@ def _check_uav_starts(ctx: _Ctx, scenario: Scenario) -> None:
                                   f"(the UAV must start in sunlight)")
 
 
+# --- limits across fields (the constants at the top) ---------------------------------------
+
+_LIMITS_DOC = "limits across fields, docs/scenario.md"
+
+
+def _over(ctx: _Ctx, field: str, what: str, limit: int, name: str, advice: str) -> ScenarioError:
+    return ctx.error(field, f"{what}: more than the {limit:,} the stack can hold ({name}, "
+                            f"{_LIMITS_DOC}): {advice}")
+
+
+def _count_limit(ctx: _Ctx, items: list, field: str, what: str, limit: int, name: str) -> None:
+    """A list too long to be worth parsing item by item."""
+    if len(items) > limit:
+        raise _over(ctx, field, f"{len(items):,} {what}", limit, name, f"use at most {limit:,}")
+
+
+def plan_steps(planner: PlannerSettings) -> int:
+    """Time steps of one plan's horizon (what Alg. 1 allocates per target)."""
+    return max(1, math.ceil(planner.horizon_s / planner.step_s - 1e-9))
+
+
+def _check_planner_limits(ctx: _Ctx, planner: PlannerSettings, n_targets: int) -> None:
+    steps = planner.horizon_s / planner.step_s
+    if steps > MAX_HORIZON_STEPS:
+        raise _over(ctx, "planner.horizon_s / planner.step_s",
+                    f"{steps:.4g} time steps per plan ({planner.horizon_s:g} s / "
+                    f"{planner.step_s:g} s)", MAX_HORIZON_STEPS, "MAX_HORIZON_STEPS",
+                    "raise step_s or shorten horizon_s")
+    # Any run may use a rollout policy (`--policy`, `evaluate`): count its look-ahead always.
+    look = plan_steps(planner) * planner.rollout_depth * max(1, n_targets)
+    if look > MAX_HORIZON_TARGET_STEPS:
+        raise _over(ctx, "planner.horizon_s / planner.step_s x planner.rollout_depth x targets",
+                    f"{look:,} predicted target positions per decision ({plan_steps(planner):,} "
+                    f"steps x {planner.rollout_depth} x {max(1, n_targets)} targets)",
+                    MAX_HORIZON_TARGET_STEPS, "MAX_HORIZON_TARGET_STEPS",
+                    "raise step_s, shorten horizon_s or use fewer targets")
+
+
+def _check_waypoint_limits(ctx: _Ctx, scenario: Scenario) -> None:
+    h = scenario.planner.horizon_s
+    for j, t in enumerate(scenario.targets):
+        times = np.fromiter((w.t_s for w in t.waypoints), dtype=float, count=len(t.waypoints))
+        # The window (s, s + h) holding the most waypoints starts just before one of them.
+        inside = np.searchsorted(times, times + h, side="left") - np.arange(len(times))
+        most = int(inside.max())
+        if most > MAX_WAYPOINTS_PER_HORIZON:
+            first = times[int(inside.argmax())]
+            raise _over(ctx, f"targets[{j}].waypoints / planner.horizon_s",
+                        f"{most:,} waypoints within one {h:g} s horizon (from t = {first:g} s; "
+                        f"the sim's target emulator publishes them in one bus message)",
+                        MAX_WAYPOINTS_PER_HORIZON, "MAX_WAYPOINTS_PER_HORIZON",
+                        "space the waypoints out or shorten planner.horizon_s")
+
+
+def check_mission_size(scenario: Scenario, dt_s: float = MISSION_DT_S, *,
+                       file: str | None = None, option: str | None = None) -> None:
+    """The mission's arrays on a time grid of `dt_s` (`simulate` / `evaluate` `--dt`; the
+    loader checks the default tick) against the limits above; `ScenarioError` if too big.
+    `option` names the command-line option that chose dt, for the message."""
+    ctx = _Ctx(file if file is not None else scenario.source_file, None)
+    n_u, n_t = len(scenario.uavs), len(scenario.targets)
+    ticks = math.ceil(scenario.duration_s / dt_s - 1e-9) + 1
+    at = f" at {option} {dt_s:g} s" if option else f" at the {dt_s:g} s mission tick"
+    grid = f"{scenario.duration_s:g} s / {dt_s:g} s"
+    if ticks > MAX_MISSION_TICKS:
+        raise _over(ctx, "duration_s", f"{ticks:,} mission ticks{at} ({grid})",
+                    MAX_MISSION_TICKS, "MAX_MISSION_TICKS",
+                    "shorten the mission or use a longer time step")
+    samples = ticks * (n_u + n_t)
+    if samples > MAX_MISSION_SAMPLES:
+        raise _over(ctx, "duration_s x (uavs + targets)",
+                    f"{samples:,} mission samples{at} ({ticks:,} ticks x {n_u} UAVs + {n_t} "
+                    f"targets)", MAX_MISSION_SAMPLES, "MAX_MISSION_SAMPLES",
+                    "shorten the mission or use fewer UAVs / targets")
+    pairs = ticks * n_u * (n_u - 1)
+    if pairs > MAX_MISSION_UAV_PAIR_SAMPLES:
+        raise _over(ctx, "duration_s x uavs^2",
+                    f"{pairs:,} UAV-pair separation samples{at} ({ticks:,} ticks x {n_u} x "
+                    f"{n_u - 1} UAV pairs)", MAX_MISSION_UAV_PAIR_SAMPLES,
+                    "MAX_MISSION_UAV_PAIR_SAMPLES", "shorten the mission or use fewer UAVs")
+
+
+def _check_limits(ctx: _Ctx, scenario: Scenario) -> None:
+    """Every limit across fields (the constants at the top of this module)."""
+    from autonomy.plan_grid import DEFAULT_CELL_M
+
+    a = scenario.area
+    width, height = a.east_max_m - a.east_min_m, a.north_max_m - a.north_min_m
+    cells = math.ceil(width / DEFAULT_CELL_M) * math.ceil(height / DEFAULT_CELL_M)
+    if cells > MAX_PLAN_GRID_CELLS:
+        raise _over(ctx, "area", f"{cells:,} planning-grid cells of {DEFAULT_CELL_M:g} m "
+                                 f"({width:g} m x {height:g} m)", MAX_PLAN_GRID_CELLS,
+                    "MAX_PLAN_GRID_CELLS", "make D smaller")
+    _count_limit(ctx, list(scenario.buildings), "buildings", "buildings", MAX_BUILDINGS,
+                 "MAX_BUILDINGS")
+    vertices = sum(len(b.footprint_m) + sum(len(r) for r in b.holes_m)
+                   for b in scenario.buildings)
+    if vertices > MAX_BUILDING_VERTICES:
+        raise _over(ctx, "buildings", f"{vertices:,} footprint and hole vertices",
+                    MAX_BUILDING_VERTICES, "MAX_BUILDING_VERTICES",
+                    "simplify the footprints or use fewer buildings")
+    n_u, n_t = len(scenario.uavs), len(scenario.targets)
+    if n_u * n_t > MAX_COVERAGE_PAIRS:
+        raise _over(ctx, "uavs x targets", f"{n_u * n_t:,} UAV-target pairs ({n_u} x {n_t}) "
+                                           f"in each tick's coverage matrix",
+                    MAX_COVERAGE_PAIRS, "MAX_COVERAGE_PAIRS", "use fewer UAVs or targets")
+    total = sum(len(t.waypoints) for t in scenario.targets)
+    if total > MAX_WAYPOINTS:
+        raise _over(ctx, "targets", f"{total:,} waypoints over all targets", MAX_WAYPOINTS,
+                    "MAX_WAYPOINTS", "use fewer waypoints")
+    _check_planner_limits(ctx, scenario.planner, n_t)
+    _check_waypoint_limits(ctx, scenario)
+    check_mission_size(scenario, MISSION_DT_S, file=ctx.file)
+
+
 # --- public API ------------------------------------------------------------------------------
 
 _TOP_KEYS = ("name", "origin", "area", "altitude_m", "duration_s", "seed", "sun", "buildings",
@@ -684,8 +862,9 @@ def scenario_from_dict(data: dict, *, file: str | os.PathLike | None = None,
     source = _string(ctx, m, "source_file", "", None) if name_of_file is None else name_of_file
     sun = _sun(ctx, m["sun"])
 
-    buildings = [_building(ctx, b, f"buildings[{i}]")
-                 for i, b in enumerate(_list(ctx, m.get("buildings", []), "buildings"))]
+    raw_buildings = _list(ctx, m.get("buildings", []), "buildings")
+    _count_limit(ctx, raw_buildings, "buildings", "buildings", MAX_BUILDINGS, "MAX_BUILDINGS")
+    buildings = [_building(ctx, b, f"buildings[{i}]") for i, b in enumerate(raw_buildings)]
     if "buildings_geojson" in m:
         imported = _geojson_buildings(dataclasses.replace(ctx, origin=origin),
                                       m["buildings_geojson"])
@@ -712,6 +891,7 @@ def scenario_from_dict(data: dict, *, file: str | os.PathLike | None = None,
     scenario = Scenario(name=name, origin=origin, area=area, altitude_m=altitude,
                         duration_s=duration, seed=seed, sun=sun, buildings=tuple(buildings),
                         uavs=uavs, targets=targets, planner=planner, source_file=source)
+    _check_limits(ctx, scenario)        # before the checks below build the World
     _check_sun_up(ctx, scenario)
     _check_uav_starts(ctx, scenario)
     return scenario
@@ -898,4 +1078,6 @@ def with_overrides(scenario: Scenario, overrides: Mapping[str, Any] | tuple[str,
         return scenario
     merged = _planner_dict(scenario.planner) | dict(overrides)
     ctx = _Ctx("--set", None)
-    return dataclasses.replace(scenario, planner=_planner(ctx, merged))
+    out = dataclasses.replace(scenario, planner=_planner(ctx, merged))
+    _check_limits(ctx, out)
+    return out
