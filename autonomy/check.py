@@ -82,7 +82,7 @@ def sun_sample_times(scenario: Scenario) -> list[tuple[float, float]]:
     if spec.fixed is not None or not spec.varying:
         return [(0.0, duration)]
     period = spec.update_period_s
-    n = int(math.ceil(duration / period))
+    n = max(1, int(math.ceil(duration / period)))  # T = 5e-324 s: T / period underflows to 0
     return [(k * period, min(period, duration - k * period)) for k in range(n)]
 
 

@@ -87,6 +87,12 @@ MAX_HORIZON_STEPS = 1_000_000
 # Plan steps x targets (at least 1): every decision predicts every candidate target over the
 # horizon, ~40-80 B per step and target (see above). At the limit: ~0.2-0.3 GB per decision.
 MAX_HORIZON_TARGET_STEPS = 4_000_000
+# Tree vertices x targets: the RRT tree of a decision is allocated at its full capacity,
+# 2 x planner.max_nodes vertices when it serves several targets (autonomy.rrt
+# SHARED_TREE_BUDGET), with one "pursuit started" flag per vertex and target (1 B, calloc'd).
+# At the limit: ~0.2 GB of flags (the tree's own arrays, ~80 B per vertex, are bounded by
+# max_nodes alone: ~1.6 GB of address space at its bound of 10^7, ~0.3 GB of it touched).
+MAX_TREE_TARGET_FLAGS = 200_000_000
 # Cells of one planning grid: area of D / DEFAULT_CELL_M^2 (autonomy.plan_grid, 1 m cells),
 # built per sun state: ~37 B per cell at the peak of a build (measured: meshgrid, rasterised
 # masks), 1 B per cell for each grid kept (up to 8 per motion check, 2 checks per planner).
@@ -512,8 +518,11 @@ _POWER_BOUNDS: dict[str, tuple[float, float, bool]] = {
     # field: (lower, upper, lower_open)
     "blade_profile_power_w": (0.0, 100_000.0, False),
     "induced_power_w": (0.0, 100_000.0, False),
-    "tip_speed_m_s": (0.0, 1000.0, True),
-    "mean_induced_velocity_m_s": (0.0, 100.0, True),
+    # Eq. 4 divides by U_tip^2 and mu^4 and takes sqrt(sqrt(1 + x^2) - x), x = v^2 / (2 mu^2):
+    # with mu near 0 that underflows (5e-324^2 = 0) or cancels to a tiny negative number
+    # (x > ~1e8), so both have a physical floor (real rotors: U_tip ~ 100 m/s, mu ~ 4 m/s).
+    "tip_speed_m_s": (1.0, 1000.0, False),
+    "mean_induced_velocity_m_s": (0.1, 100.0, False),
     "fuselage_drag_ratio": (0.0, 10.0, False),
     "air_density_kg_m3": (0.0, 2.0, True),
     "rotor_solidity": (0.0, 1.0, True),
@@ -757,6 +766,18 @@ def _check_planner_limits(ctx: _Ctx, planner: PlannerSettings, n_targets: int) -
                     "raise step_s, shorten horizon_s or use fewer targets")
 
 
+def _check_tree_limits(ctx: _Ctx, planner: PlannerSettings, n_targets: int) -> None:
+    from autonomy.rrt import SHARED_TREE_BUDGET
+
+    share = SHARED_TREE_BUDGET if n_targets > 1 else 1.0
+    flags = int(planner.max_nodes * share) * max(1, n_targets)
+    if flags > MAX_TREE_TARGET_FLAGS:
+        raise _over(ctx, "planner.max_nodes x targets",
+                    f"{flags:,} tree-vertex x target flags per decision ({planner.max_nodes:,} "
+                    f"nodes x {share:g} x {max(1, n_targets)} targets)", MAX_TREE_TARGET_FLAGS,
+                    "MAX_TREE_TARGET_FLAGS", "lower max_nodes or use fewer targets")
+
+
 def _check_waypoint_limits(ctx: _Ctx, scenario: Scenario) -> None:
     h = scenario.planner.horizon_s
     for j, t in enumerate(scenario.targets):
@@ -830,6 +851,7 @@ def _check_limits(ctx: _Ctx, scenario: Scenario) -> None:
         raise _over(ctx, "targets", f"{total:,} waypoints over all targets", MAX_WAYPOINTS,
                     "MAX_WAYPOINTS", "use fewer waypoints")
     _check_planner_limits(ctx, scenario.planner, n_t)
+    _check_tree_limits(ctx, scenario.planner, n_t)
     _check_waypoint_limits(ctx, scenario)
     check_mission_size(scenario, MISSION_DT_S, file=ctx.file)
 
