@@ -14,7 +14,9 @@ suggests computing the next plans before the current intercept ends. Here:
    (`usable`): it was made for the plan being flown, the survey came no later than the
    intercept time, and nobody has visited or claimed the prepared NN since;
 3. the new plan is flown as the rest of the old one followed by the new one (`bridge`), one
-   continuous path on the same step grid, so the tracker never sees a jump.
+   continuous path on the same step grid, so the tracker never sees a jump. A survey that
+   comes a moment after the intercept vertex (the navigator then extends the pursuit; the
+   preparation is kept for the extension) takes the new plan over where it is by then.
 
 A prepared decision that does not hold is dropped, and the decision is made then, as the
 paper does. Both harnesses (the in-process simulator and the onboard service) use the same
@@ -37,8 +39,11 @@ if TYPE_CHECKING:
 
 # How far past the intercept vertex a survey may come for the prepared decision to hold: the
 # vertex is where Alg. 1 saw the target; coverage is judged on the harness's own tick (0.25 s
-# in-process, a telemetry batch on board), which can land just after it.
-LATE_SURVEY_S = 0.5
+# in-process; on board a telemetry batch, plus the planner's lead over the last report), and
+# a tracked path lags its plan by a second or so (then the navigator extends the pursuit
+# and keeps the preparation). Two Alg. 1 steps: the vehicle is then about 20 m along the new
+# plan's start; the tracker closes that, or the deviation check replans that one target.
+LATE_SURVEY_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -61,6 +66,11 @@ class PreparedDecision:
     @property
     def nn(self) -> int | None:
         return self.decided.nn if self.plan is not None else None
+
+    def detail_line(self) -> str:
+        """For logs: the candidates planned and which were found."""
+        return " ".join(f"{p.target_id}:{'L=%.0f' % p.length_m if p.found else p.status.value}"
+                        for p in self.plans) or "no candidate"
 
 
 def start_of(plan: InterceptPlan, own: VehicleState) -> VehicleState | None:
@@ -105,5 +115,6 @@ def bridge(old: InterceptPlan, new: InterceptPlan, t_s: float) -> InterceptPlan:
     """The new plan preceded by what is left of the old one from the step containing t: both
     share the step grid (the new one starts at the old one's intercept vertex), so the result
     is one path that `point_at` reads across the switch."""
-    rest = tuple(p for p in old.path[:-1] if p.t_s + old.step_s > t_s)
+    rest = tuple(p for p in old.path[:-1]
+                 if p.t_s + old.step_s > t_s and p.t_s < new.start_t_s)
     return replace(new, path=rest + new.path)

@@ -52,6 +52,8 @@ from autonomy.vehicle import UnicycleCommand, VehicleModel, VehicleState, move
 from autonomy.world import World
 
 
+# The replan reason of a path that reached its intercept vertex without the survey.
+PATH_ENDED = "path ended without a visit"
 # Points per step at which the energy-margin rule asks whether the arc is sunlit.
 SUN_SAMPLES = 4
 # Time between the points at which a give-way control's clearance is checked: a UAV at
@@ -277,6 +279,25 @@ class Navigator:
         if st.plan is plan:
             st = replace(st, ahead=prepared, ahead_for=plan)
         self.state = st
+
+    def takes_over(self, t_s: float, own: VehicleState, fleet: FleetView,
+                   targets: Sequence[TargetView]) -> bool:
+        """Would an update now take a prepared decision over (the NN surveyed, the preparation
+        holding)? Cheap: no planning; a harness uses it to know the update will be quick."""
+        st = self.state
+        if st.mode is not Mode.PURSUE or st.nn is None:
+            return False
+        seen = fleet.last_visit_s.get(st.nn)
+        if seen is None or seen < st.chosen_at_s:
+            return False
+        return self._takes_over(st, t_s, own, fleet, targets) is not None
+
+    def end_command(self, plan: InterceptPlan, own: VehicleState) -> UnicycleCommand:
+        """What to fly once `plan`'s path is over and no new guidance has come (a decision
+        running late on board): the safe loiter from the plan's end, not its last control held
+        on (which once backed a UAV straight out of D for 12 s at x20)."""
+        end = ahead.start_of(plan, own) if plan.found else None
+        return self._safe_command(end) if end is not None else UnicycleCommand()
 
     def _takes_over(self, st: NavigatorState, t_s: float, own: VehicleState, fleet: FleetView,
                     targets: Sequence[TargetView]):
@@ -576,9 +597,15 @@ class Navigator:
             # The NN is out of reach from here: choose afresh (possibly the same one later).
             return replace(st, mode=Mode.DECIDE, nn=None, plan=None, stats=stats)
         events.append(NavEvent(t_s, EventKind.REPLANNED, st.nn, why))
+        kept = {}
+        if why == PATH_ENDED and st.ahead is not None and st.ahead.after is st.plan:
+            # The intercept came a moment late (a tracked path lags its plan; on board, the
+            # camera's check runs on reports): the short continuation ends in the same visit,
+            # so the decision prepared for after it still stands.
+            kept = dict(ahead=replace(st.ahead, after=plan), ahead_for=plan)
         return replace(st, plan=plan, plan_track=target.trajectory, checked_at_s=t_s,
                        plan_may_shade=self._crosses_shadow(plan, own.t_s),
-                       stats=stats)
+                       stats=stats, **kept)
 
     def _pursuit_status(self, st: NavigatorState, t_s: float, own: VehicleState,
                         fleet: FleetView, by_id: Mapping[int, TargetView],
@@ -601,7 +628,7 @@ class Navigator:
             return st, "resume"
         point = st.plan.point_at(own.t_s)
         if point is None:
-            return st, "path ended without a visit"
+            return st, PATH_ENDED
         if st.plan_track is not None:
             qx, qy = st.plan_track.position(t_s)
             if math.hypot(target.east_m - qx, target.north_m - qy) > self.config.track_tolerance_m:
@@ -689,7 +716,9 @@ class Navigator:
                 starts = np.column_stack([np.full(len(speeds), own.east_m),
                                           np.full(len(speeds), own.north_m)])
                 ends = np.column_stack([ex, ey])
-                inside = self.world.in_area(ends)
+                # Out of D (a late plan, a tracker's swing): steps back toward it count.
+                here_out = self.world.outside_area_m(starts[:1])[0]
+                inside = self.world.outside_area_m(ends) <= here_out + 1e-9
                 free = self.world.obstacle_free(starts, ends) & inside
                 if not free.any():
                     # Already within the safety radius of a building (a tracked path strays

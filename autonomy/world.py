@@ -158,6 +158,14 @@ class World:
         return ((xy[:, 0] >= a.east_min_m) & (xy[:, 0] <= a.east_max_m)
                 & (xy[:, 1] >= a.north_min_m) & (xy[:, 1] <= a.north_max_m))
 
+    def outside_area_m(self, xy: np.ndarray) -> np.ndarray:
+        """How far each point is outside D (0 inside)."""
+        xy = _as_xy(xy)
+        a = self.area
+        dx = np.maximum(np.maximum(a.east_min_m - xy[:, 0], xy[:, 0] - a.east_max_m), 0.0)
+        dy = np.maximum(np.maximum(a.north_min_m - xy[:, 1], xy[:, 1] - a.north_max_m), 0.0)
+        return np.hypot(dx, dy)
+
     def obstacle_free(self, a_xy: np.ndarray, b_xy: np.ndarray) -> np.ndarray:
         """Horizontal segments at altitude z that do not enter the interior of a building
         taller than z grown by the safety radius (touching its boundary is allowed)."""
@@ -233,6 +241,20 @@ class World:
             return np.zeros(len(xy), dtype=bool)
         finite = np.isfinite(xy).all(axis=1)
         return finite & ~shapely.contains_xy(sh.geometry, xy[:, 0], xy[:, 1])
+
+    def shadow_depth_m(self, xy: np.ndarray, t_s: float = 0.0) -> np.ndarray:
+        """For points at altitude z: how far inside a shadow each is (the distance to the
+        nearest sunlit point, 0 for a sunlit one; inf when the sun is down)."""
+        xy = _as_xy(xy)
+        sh = self._shadow(t_s)
+        if sh.dark:
+            return np.full(len(xy), np.inf)
+        depth = np.zeros(len(xy))
+        inside = ~self.sunlit(xy, t_s) & np.isfinite(xy).all(axis=1)
+        if inside.any():
+            pts = shapely.points(xy[inside])
+            depth[inside] = shapely.distance(shapely.boundary(sh.geometry), pts)
+        return depth
 
     def segments_sunlit(self, a_xy: np.ndarray, b_xy: np.ndarray, t_s: float = 0.0) -> np.ndarray:
         """Horizontal segments at altitude z that never enter a shadow's interior."""

@@ -5,6 +5,8 @@ against the test city's buildings, the planner worker with a real Navigator."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import json
 import math
 import threading
@@ -221,9 +223,12 @@ class StillFleet:
         return [self.target]
 
 
-def test_planner_worker_decides_and_hands_guidance_over_at_its_planned_time():
+@pytest.mark.parametrize("plan_ahead", [True, False])
+def test_planner_worker_decides_and_hands_guidance_over_at_its_planned_time(plan_ahead):
     config = city_config()
     scenario = config.scenario
+    scenario = replace(scenario, planner=replace(scenario.planner, plan_ahead=plan_ahead))
+    config = replace(config, scenario=scenario)
     spec = scenario.uavs[0]
     model = vehicle_model(spec)
     world = World.from_scenario(scenario)
@@ -242,13 +247,20 @@ def test_planner_worker_decides_and_hands_guidance_over_at_its_planned_time():
                            slot=slot, now_s=lambda: clock["t"], wall_s=time.monotonic,
                            log=QUIET, stop=stop, beat=lambda: beats.append(time.monotonic()))
     worker.plan_once()
-    # A decision: hover at once, the chosen plan from the planned-for time on.
     hold, chosen = slot.current, slot.pending
-    assert hold.from_s == 10.0 and hold.command == UnicycleCommand() and hold.claim is None
     assert chosen.from_s >= 10.0 + config.control.planning_lead_min_s
     assert chosen.nn == 0 and chosen.claim == 0 and chosen.plan is not None
-    assert slot.take(chosen.from_s - 0.01) is hold
+    if plan_ahead:
+        # A decision never stops the vehicle: what it flew goes on until the plan takes over.
+        assert hold is None
+    else:
+        # The paper's timing: hover at once, the chosen plan from the planned-for time on.
+        assert hold.from_s == 10.0 and hold.command == UnicycleCommand() and hold.claim is None
+        assert slot.take(chosen.from_s - 0.01) is hold
     assert slot.take(chosen.from_s) is chosen and slot.pending is None
+    # Past the plan's end the loop flies a safe loiter from its end, not a hover or the last
+    # control held on.
+    assert chosen.command != UnicycleCommand()
     assert worker.updates == 1
     # As a thread: planning while started, the watchdog beaten, gone when stopped.
     worker.start()

@@ -97,6 +97,8 @@ def setpoint(t_s: float, east_m: float, north_m: float, up_m: float, heading_rad
 
 
 GUARD_SAMPLES = 4
+# In shadow, an arc may go this much deeper than the start (sampling along an edge that bends).
+SHADOW_DEPTH_SLACK_M = 0.25
 # The shadow guard applies at mission altitude only (shadows are computed at z; climbing and
 # landing legs are not patrol flight).
 SHADOW_GUARD_BAND_M = 2.0
@@ -110,7 +112,8 @@ def safe(sp: Setpoint, east_m: float, north_m: float, up_m: float, heading_rad: 
     the planner's safety margin, which a tracking error may already have put the UAV in).
     With `shadow_t_s` (the no-margin rule, at mission time t) a sunlit UAV must also stay in
     sun: a tracker recovering from a back-up turn can swing a few metres off a plan that runs
-    along a shadow's edge (seen in SITL). A UAV already in shadow is never held there."""
+    along a shadow's edge (seen in SITL). A UAV already in shadow may leave it or follow its
+    edge, never go deeper."""
     return _arc_safe(east_m, north_m, up_m, heading_rad, sp.command, horizon_s, world,
                      shadow_t_s, samples=GUARD_SAMPLES)
 
@@ -135,10 +138,21 @@ def _arc_safe(east_m: float, north_m: float, up_m: float, heading_rad: float,
     arc = np.array(pts)
     if world.inside_building(arc).any():
         return False
+    # Eq. 2's area D: a held setpoint must not carry the vehicle out of it (a late decision at
+    # x20 once left a UAV backing out of D for 12 s), nor, once out, farther away.
+    out_m = world.outside_area_m(arc[:, :2])
+    if (out_m > world.outside_area_m(np.array([[east_m, north_m]]))[0] + 1e-6).any():
+        return False
     if shadow_t_s is not None and abs(up_m - world.altitude_m) < SHADOW_GUARD_BAND_M:
         here = np.array([[east_m, north_m]])
-        if world.sunlit(here, shadow_t_s)[0] and not world.sunlit(arc[:, :2], shadow_t_s).all():
-            return False
+        if world.sunlit(here, shadow_t_s)[0]:
+            return bool(world.sunlit(arc[:, :2], shadow_t_s).all())
+        # Already in shadow (a report on the edge, a tracker's swing): the way out may run
+        # along the edge, never deeper. "In shadow, anything goes" let a UAV hovering on a
+        # shadow's edge back 7 m into it at 10 m/s at x20 (CI, reference-2uav seed 2).
+        depth_here = float(world.shadow_depth_m(here, shadow_t_s)[0])
+        depth = world.shadow_depth_m(arc[:, :2], shadow_t_s)
+        return bool((depth <= depth_here + SHADOW_DEPTH_SLACK_M).all())
     return True
 
 

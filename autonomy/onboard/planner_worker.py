@@ -6,10 +6,19 @@ snapshots come from, where guidance goes) and start / pause / join. It owns the 
 nothing else calls it while the thread runs.
 
 Planning latency: a decision can take a good part of a second of wall time, which at a SITL
-speed-up of K is K times more of vehicle time. The planner therefore plans from the reported
-state predicted `lead` seconds ahead (the current setpoint held), with `lead` the recent
-worst duration of that kind of update; a new guidance takes over at the time it was planned
-for. Setpoints keep flowing meanwhile, so their gaps stay far below GUID_TIMEOUT.
+speed-up of K is K times more of vehicle time. So (planner.plan_ahead, autonomy.ahead) the
+decision that follows a visit is prepared in a second thread while the vehicle flies toward
+that visit, from the plan's own end, and the navigator takes it over at the survey in an
+update as cheap as any other. Updates that do plan (replans, a decision the preparation could
+not cover) plan from the reported state predicted `lead` seconds ahead along the command being
+flown, with `lead` the recent median duration of that kind of update; a new guidance takes
+over at the time it was planned for, and the vehicle keeps flying meanwhile. Only with
+plan_ahead off does a decision hover the vehicle (the paper decides where the UAV is).
+Setpoints keep flowing in every case, so their gaps stay far below GUID_TIMEOUT.
+
+The planner's deadline counts the planning thread's own CPU time (`time.thread_time`, the
+navigator's clock), so how much a plan may search does not depend on the speed-up or on the
+machine's other load: the same inputs give the same plan as in `sunpatrol simulate`.
 """
 
 from __future__ import annotations
@@ -19,6 +28,7 @@ import statistics
 import threading
 import time
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable, Protocol
 
 from autonomy.mission import DEFAULT_DT_S
@@ -67,6 +77,12 @@ class PlannerWorker:
         self._durations = {True: deque(maxlen=LEAD_WINDOW), False: deque(maxlen=LEAD_WINDOW)}
         self.updates = 0
         self._last_t_nav = -math.inf
+        # Plan-ahead: one preparation at a time, in its own thread (its CPU clock is its own).
+        self._ahead = ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan-ahead")
+        self._preparing: tuple[Future, object] | None = None
+        self._end: tuple[object, UnicycleCommand] = (None, UnicycleCommand())
+        self.live_decisions = 0         # decisions made at the survey (nothing prepared held)
+        self.prepare_errors = 0
 
     # ------------------------------------------------------------------ the service's calls
     def start(self) -> None:
@@ -85,6 +101,8 @@ class PlannerWorker:
         self._run.clear()
         if self._thread is not None:
             self._thread.join(timeout=timeout_s)
+        # A preparation still running finishes on its own (it holds no resource); not waited.
+        self._ahead.shutdown(wait=False, cancel_futures=True)
 
     # ------------------------------------------------------------------ the thread
     def _loop(self) -> None:
@@ -149,16 +167,22 @@ class PlannerWorker:
             tid for tid, end in last.items() if end >= now - 1.5 * VISIT_PUBLISH_PERIOD_S}
         last.update({tid: now for tid in watching})
         deciding = self._decides_now(last, max(now + self._lead_s(True), self._last_t_nav))
+        if deciding and self.navigator.state.ahead is not None:
+            # A prepared decision taken over is as quick as any update: no decision lead.
+            here = VehicleState(t_s=now, east_m=rep.east_m, north_m=rep.north_m,
+                                up_m=self.config.altitude_m, heading_rad=rep.heading_rad)
+            deciding = not self.navigator.takes_over(
+                now, here, FleetView(self.fleet.peers(now), last), self.fleet.targets(now))
         lead = self._lead_s(deciding)
         # Never back in time: a plan made for t_nav must not be judged at an earlier time.
         t_nav = max(now + lead, self._last_t_nav)
         self._last_t_nav = t_nav
         last.update({tid: t_nav for tid in watching})
         st = self.navigator.state
-        if deciding:
-            # Hover while deciding: the start the plans are made from is then where the
-            # vehicle really is when they take over, however long the decision takes.
-            # No claim while choosing: the old NN is surveyed or yielded.
+        if deciding and not self.navigator.settings.plan_ahead:
+            # The paper's timing: hover while deciding, so that the start the plans are made
+            # from is where the vehicle really is when they take over, however long the
+            # decision takes. No claim while choosing: the old NN is surveyed or yielded.
             self.slot.hold(Guidance(now, None, UnicycleCommand(), st.mode, st.nn, None, None))
             own = VehicleState(t_s=t_nav, east_m=rep.east_m, north_m=rep.north_m,
                                up_m=self.config.altitude_m, heading_rad=rep.heading_rad)
@@ -170,19 +194,59 @@ class PlannerWorker:
                                heading_rad=h, speed_m_s=cmd.speed_m_s,
                                yaw_rate_rad_s=cmd.yaw_rate_rad_s)
         targets = self.fleet.targets(t_nav)
+        fleet = FleetView(self.fleet.peers(t_nav), last)
+        self._collect_preparation()
         began = self.wall_s()
-        out = self.navigator.update(t_nav, own, FleetView(self.fleet.peers(t_nav), last),
-                                    targets)
+        adopted_before = self.navigator.stats.adopted
+        out = self.navigator.update(t_nav, own, fleet, targets)
         took = self.wall_s() - began
+        adopted = self.navigator.stats.adopted > adopted_before
         planned = any(e.kind.value in ("chose", "replanned", "plan_failed") for e in out.events)
-        self._durations[planned or deciding].append(took)
+        if planned and not adopted:
+            self._durations[True].append(took)
+            if any(e.kind.value in ("chose", "plan_failed") for e in out.events):
+                self.live_decisions += 1
+        else:
+            self._durations[False].append(took)
         self.updates += 1
+        self._start_preparation(own, fleet, targets)
         st = self.navigator.state
         plan = st.plan if st.mode is Mode.PURSUE else None
         claim = self.navigator.claim
         intercept = st.plan.intercept_t_s if (claim is not None and st.plan) else None
-        self.slot.offer(Guidance(t_nav, plan, out.command, out.mode, out.nn, claim,
+        # Past the plan's end (a survey later than planned, a decision overrunning its lead)
+        # the control loop flies this: a safe loiter from the plan's end.
+        if plan is not None and self._end[0] is not plan:
+            self._end = (plan, self.navigator.end_command(plan, own))
+        command = out.command if plan is None else self._end[1]
+        self.slot.offer(Guidance(t_nav, plan, command, out.mode, out.nn, claim,
                                  intercept if intercept is not None else t_nav))
         for e in out.events:
             self.log.info("nav_" + e.kind.value, t_s=e.t_s, target=e.target_id,
                           detail=e.detail, took_wall_s=took, lead_s=lead)
+
+    # ------------------------------------------------------------------ plan-ahead
+    def _start_preparation(self, own: VehicleState, fleet: FleetView,
+                           targets: list[TargetView]) -> None:
+        if self._preparing is not None or not self.navigator.needs_preparation():
+            return
+        plan = self.navigator.state.plan
+        future = self._ahead.submit(self.navigator.prepare, own, fleet, targets)
+        self._preparing = (future, plan)
+
+    def _collect_preparation(self) -> None:
+        """A finished preparation goes to the navigator (in this thread, which owns it)."""
+        if self._preparing is None or not self._preparing[0].done():
+            return
+        future, plan = self._preparing
+        self._preparing = None
+        try:
+            prepared = future.result()
+        except Exception as exc:  # noqa: BLE001 - a failed preparation: decide at the survey
+            self.prepare_errors += 1
+            self.log.error("prepare_error", error=f"{type(exc).__name__}: {exc}")
+            prepared = None
+        self.navigator.offer(prepared, plan)
+        if prepared is not None:
+            self.log.info("nav_prepared", t_s=prepared.from_s, target=prepared.nn,
+                          after=plan.target_id, detail=prepared.detail_line())

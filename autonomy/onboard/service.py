@@ -27,7 +27,7 @@ from typing import Callable
 
 import numpy as np
 
-from autonomy.navigator import NavigatorConfig, Navigator
+from autonomy.navigator import NavigatorConfig, Navigator, uav_rng
 from autonomy.onboard.config import EndAction, OnboardConfig
 from autonomy.onboard.controller import Setpoint
 from autonomy.onboard.grid_cache import GridCacheDir
@@ -75,7 +75,7 @@ class Service:
         self.world = World.from_scenario(scenario)
         self.merge_gap_s = 1.5 * (1.0 / config.mavlink.telemetry_hz) * 2.0
         self.grid_cache = GridCacheDir(self._grid_cache_dir(), log)
-        rng = np.random.default_rng([config.seed, config.uav_id])
+        rng = uav_rng(config.seed, config.uav_id)
         self.navigator = Navigator(self.spec.id, self.world, self.model,
                                    self.spec.footprint_radius_m, scenario.planner, rng,
                                    config=NavigatorConfig(deviation_tolerance_m=30.0),
@@ -219,7 +219,11 @@ class Service:
                       if link.signing_rejections else "-",
                       store_errors=self.records.errors, command_retries=link.retries_sent,
                       max_setpoint_gap_s=g.max_setpoint_gap_s,
-                      visits=self.fleet.visits_recorded, link_losses=self.link_losses)
+                      visits=self.fleet.visits_recorded, link_losses=self.link_losses,
+                      decisions_prepared=self.navigator.stats.prepared,
+                      decisions_adopted=self.navigator.stats.adopted,
+                      decisions_live=self.planner.live_decisions,
+                      prepare_errors=self.planner.prepare_errors)
 
     def _phases(self) -> str:
         cfg = self.config
