@@ -13,13 +13,14 @@ from dataclasses import dataclass
 
 from autonomy.errors import UserError
 
-HELP = ("Print this machine's figures: LoS checks/s, planning time, mission speed, fleet load "
-        "at 1x.")
+HELP = ("Print this machine's figures: LoS checks/s, planning time, mission speed, plot time, "
+        "fleet load at 1x.")
 
 # name -> module; run in this order.
 SUITES: dict[str, str] = {
     "los": "autonomy.bench.los",
     "mission": "autonomy.bench.mission",
+    "plots": "autonomy.bench.plots",
     "planner": "autonomy.bench.planner",
     "emulator": "sim_bridge.bench",
     "sitl": "fleet.bench_sim",
