@@ -19,10 +19,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (backend first)
 import numpy as np  # noqa: E402
 import shapely  # noqa: E402
-from matplotlib.collections import PatchCollection  # noqa: E402
+from matplotlib.collections import PathCollection  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
-from matplotlib.patches import Circle, Patch, PathPatch  # noqa: E402
+from matplotlib.patches import Circle, Patch  # noqa: E402
 from matplotlib.path import Path as MplPath  # noqa: E402
 
 from autonomy.rundir import (REPORT_FILE, VISITS_FILE, read_csv, read_visits,  # noqa: E402
@@ -62,19 +62,71 @@ def _geometry_paths(geom) -> list[MplPath]:
     return paths
 
 
-def _draw_city(ax, scenario: Scenario, world: World, t_s: float, norm: Normalize, cmap) -> None:
+class _City:
+    """What every panel draws of the city, built once per figure: one matplotlib path per
+    building (exterior + holes) and its height colour, split into the buildings below the
+    flight altitude and the taller ones (hatched, black outline), plus the shadow paths of
+    the last sun state drawn."""
+
+    def __init__(self, scenario: Scenario, world: World, norm: Normalize, cmap):
+        self.scenario, self.world = scenario, world
+        tall = np.array([b.height_m >= scenario.altitude_m for b in scenario.buildings],
+                        dtype=bool)
+        paths = [_ring_path([np.asarray(b.footprint_m)] + [np.asarray(h) for h in b.holes_m])
+                 for b in scenario.buildings]
+        # One colormap call for all buildings: called per building it was ~1.6 s of a
+        # 1,240-building, five-panel figure.
+        colours = cmap(norm(np.array([b.height_m for b in scenario.buildings], dtype=float)))
+        colours = np.asarray(colours, dtype=float).reshape(-1, 4)
+        self.low = ([p for p, t in zip(paths, tall) if not t], colours[~tall])
+        self.tall = ([p for p, t in zip(paths, tall) if t], colours[tall])
+        self.tall_hatch = (MplPath.make_compound_path(*self.tall[0]) if self.tall[0]
+                           else None)
+        self._shadow_geom = None
+        self._shadow_paths: list[MplPath] = []
+
+    def shadow_paths(self, t_s: float) -> list[MplPath]:
+        geom = self.world.shadows(t_s)
+        # The world caches one geometry per sun state, so a fixed sun (or panels within one
+        # sun update period) gives the same object: convert it once.
+        if geom is not self._shadow_geom:
+            self._shadow_geom, self._shadow_paths = geom, _geometry_paths(geom)
+        return self._shadow_paths
+
+
+def _draw_city(ax, city: _City, t_s: float) -> None:
+    # One collection per kind per panel, not one patch per polygon: with 1,000+ buildings the
+    # per-artist cost of matplotlib (add_patch limit updates, layout, per-path draw calls)
+    # dominated the whole `sunpatrol simulate` (docs/performance.md, "Plots").
+    scenario, world = city.scenario, city.world
     if world.sun_elevation_rad(t_s) > 0.0:
-        shadow = world.shadows(t_s)
-        patches = [PathPatch(p) for p in _geometry_paths(shadow)]
-        ax.add_collection(PatchCollection(patches, facecolor="#5b6b8a", edgecolor="none",
-                                          alpha=0.28, zorder=1))
-    for b in scenario.buildings:
-        rings = [np.asarray(b.footprint_m)] + [np.asarray(h) for h in b.holes_m]
-        tall = b.height_m >= scenario.altitude_m
-        ax.add_patch(PathPatch(_ring_path(rings), facecolor=cmap(norm(b.height_m)),
-                               edgecolor="black" if tall else "#777777",
-                               linewidth=1.1 if tall else 0.4,
-                               hatch="//" if tall else None, zorder=2))
+        ax.add_collection(PathCollection(city.shadow_paths(t_s), facecolors="#5b6b8a",
+                                         edgecolors="none", alpha=0.28, zorder=1),
+                          autolim=False)
+    # Patches default to mitred joins, collections to round ones: keep the old outlines.
+    low_paths, low_colours = city.low
+    if low_paths:
+        ax.add_collection(PathCollection(low_paths, facecolors=low_colours,
+                                         edgecolors="#777777", linewidths=0.4,
+                                         joinstyle="miter", zorder=2), autolim=False)
+    tall_paths, tall_colours = city.tall
+    if tall_paths:
+        # Drawn after the lower ones, so a shared wall shows the obstacle's black outline.
+        # Faces, then the hatch, then the outlines, as Agg draws one hatched patch. Agg
+        # renders a hatch tile per hatched path: per building that was ~1.2 s of the five
+        # panels, so the hatch is one compound path of all tall buildings (the tiles are
+        # anchored to the canvas, so the lines fall on the same pixels).
+        ax.add_collection(PathCollection(tall_paths, facecolors=tall_colours,
+                                         edgecolors="none", zorder=2), autolim=False)
+        # A collection with no face and no edge colour is not drawn at all: a transparent
+        # edge of width 0 keeps the hatch.
+        ax.add_collection(PathCollection([city.tall_hatch], facecolors="none",
+                                         edgecolors=(0.0, 0.0, 0.0, 0.0), linewidths=0.0,
+                                         hatch="//", hatchcolors="black", zorder=2),
+                          autolim=False)
+        ax.add_collection(PathCollection(tall_paths, facecolors="none", edgecolors="black",
+                                         linewidths=1.1, joinstyle="miter", zorder=2),
+                          autolim=False)
     a = scenario.area
     ax.set_xlim(a.east_min_m, a.east_max_m)
     ax.set_ylim(a.north_min_m, a.north_max_m)
@@ -114,13 +166,14 @@ def plot_panels(run_dir: Path, scenario: Scenario, world: World,
     cmap = plt.get_cmap("YlOrBr")
     radius = {u.id: u.footprint_radius_m for u in scenario.uavs}
     uav_colour = {u.id: _UAV_COLOURS[k % len(_UAV_COLOURS)] for k, u in enumerate(scenario.uavs)}
+    city = _City(scenario, world, norm, cmap)
     for p in range(rows * cols):
         ax = axes[p // cols][p % cols]
         if p >= n_panels:
             ax.set_visible(False)
             continue
         t0, t1 = p * PANEL_S, min(scenario.duration_s, (p + 1) * PANEL_S)
-        _draw_city(ax, scenario, world, 0.5 * (t0 + t1), norm, cmap)
+        _draw_city(ax, city, 0.5 * (t0 + t1))
         for n, (tid, tr) in enumerate(targets.items()):
             w = _window(tr, t0, t1)
             if not len(w["t_s"]):
