@@ -19,7 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402  (backend first)
 import numpy as np  # noqa: E402
 import shapely  # noqa: E402
-from matplotlib.collections import PathCollection  # noqa: E402
+from matplotlib.collections import LineCollection, PathCollection  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Circle, Patch  # noqa: E402
@@ -174,12 +174,17 @@ def plot_panels(run_dir: Path, scenario: Scenario, world: World,
             continue
         t0, t1 = p * PANEL_S, min(scenario.duration_s, (p + 1) * PANEL_S)
         _draw_city(ax, city, 0.5 * (t0 + t1))
+        # Target tracks: one collection per panel. The end squares and visit stars stay
+        # Line2D markers: a scatter draws them about a pixel smaller (Agg snaps Line2D
+        # markers to whole pixels).
+        lines, line_colours = [], []
         for n, (tid, tr) in enumerate(targets.items()):
             w = _window(tr, t0, t1)
             if not len(w["t_s"]):
                 continue
             colour = _TARGET_COLOURS[n % len(_TARGET_COLOURS)]
-            ax.plot(w["x_m"], w["y_m"], "--", color=colour, lw=1.4, zorder=3)
+            lines.append(np.column_stack([w["x_m"], w["y_m"]]))
+            line_colours.append(colour)
             ax.plot(w["x_m"][-1], w["y_m"][-1], "s", color=colour, ms=6, mec="black",
                     mew=0.6, zorder=5)
             ax.annotate(f"T{tid}", (w["x_m"][-1], w["y_m"][-1]), xytext=(4, 4),
@@ -190,6 +195,9 @@ def plot_panels(run_dir: Path, scenario: Scenario, world: World,
                 x, y = np.interp(v.t_s, tr["t_s"], tr["x_m"]), np.interp(v.t_s, tr["t_s"], tr["y_m"])
                 ax.plot(x, y, "*", color=uav_colour.get(v.uav, "gold"), mec="black", mew=0.6,
                         ms=11, zorder=6)
+        if lines:
+            ax.add_collection(LineCollection(lines, colors=line_colours, linewidths=1.4,
+                                             linestyles="--", zorder=3), autolim=False)
         for n, (uid, tr) in enumerate(uavs.items()):
             w = _window(tr, t0, t1)
             if not len(w["t_s"]):
