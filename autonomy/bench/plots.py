@@ -2,8 +2,8 @@
 than 1,000 buildings (goal: both plots in <= 2 s on the 2-core reference machine).
 
 City: `sunpatrol generate --seed 5 --size 2400,2400 --lots 3 --density 0.7` (1,240 rectangular
-buildings of 30-120 m, z = 65 m, fixed sun, 5 targets, 1 UAV, 500 s: five 100 s panels). The repository has no OpenStreetMap export that large (the Broadway
-one has 67 footprints), and what the plot costs grows with the number of polygons drawn, so a
+buildings of 30-120 m, z = 65 m, fixed sun, 5 targets, 1 UAV, 500 s: five 100 s panels). The
+repository has no OpenStreetMap export that large (the Broadway one has 67 footprints), and what the plot costs grows with the number of polygons drawn, so a
 generated city of about the size of the measured OSM one (1,238 buildings) stands in for it.
 
 The mission is flown once, in-process, into a temporary run directory; only the plots are
