@@ -24,6 +24,7 @@ SUITES: dict[str, str] = {
     "planner": "autonomy.bench.planner",
     "emulator": "sim_bridge.bench",
     "sitl": "fleet.bench_sim",
+    "agreement": "fleet.bench_agreement",
     "load": "fleet.bench_load",
 }
 

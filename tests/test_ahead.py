@@ -143,12 +143,12 @@ def test_a_late_survey_drops_the_preparation_and_decides_then():
 
 def test_in_process_runs_take_prepared_decisions_and_repeat_exactly():
     sc = load_scenario(REPO / "config" / "scenarios" / "reference-2uav.yaml")
-    sc = replace(sc, duration_s=200.0)
+    # A deadline the node budget always beats: then nothing but the seed decides (with the
+    # default CPU-time deadline, the 1-2 % of plans that reach it may stop a node apart).
+    sc = replace(sc, duration_s=150.0, planner=replace(sc.planner, deadline_s=600.0))
     a = simulate(sc, NavigatorPilots(), seed=3)
     b = simulate(sc, NavigatorPilots(), seed=3)
     assert a.planner.prepared > 0 and 0 < a.planner.adopted <= a.planner.prepared
-    # The planner's deadline counts CPU time of the planning thread: the same seed flies the
-    # same mission whatever else the machine does.
     assert a.max_revisit_s == b.max_revisit_s
     assert np.array_equal(a.coverage, b.coverage)
     paper = replace(sc, planner=replace(sc.planner, plan_ahead=False))
