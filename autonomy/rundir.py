@@ -127,12 +127,14 @@ def write_json_atomic(path: Path, payload: Any) -> None:
 
 
 class _CsvAppender:
-    def __init__(self, path: Path, columns: tuple[str, ...]):
+    def __init__(self, path: Path, columns: tuple[str, ...], append: bool = False):
         self.path = path
-        self._fh: IO[str] = open(path, "w", encoding="utf-8", newline="")
+        # append: a resumed writer goes on after the rows (and header) already there.
+        self._fh: IO[str] = open(path, "a" if append else "w", encoding="utf-8", newline="")
         # Minimal quoting: only free-text fields (event details) ever contain commas.
         self._writer = csv.writer(self._fh, lineterminator="\n")
-        self._writer.writerow(columns)
+        if not append:
+            self._writer.writerow(columns)
         self._fh.flush()
         self._pending = 0
 
@@ -161,17 +163,20 @@ class RunWriter:
     """
 
     def __init__(self, out_dir: Path | str, scenario: dict[str, Any],
-                 uav_ids: Iterable[int], target_ids: Iterable[int]):
+                 uav_ids: Iterable[int], target_ids: Iterable[int], resume: bool = False):
+        """resume: the directory holds this run's files, cut to whole rows by the caller
+        (fleet/recorder_resume.py); append to them instead of starting over."""
         self.out_dir = Path(out_dir)
-        prepare_run_dir(self.out_dir)
-        write_json_atomic(self.out_dir / SCENARIO_FILE, scenario)
+        if not resume:
+            prepare_run_dir(self.out_dir)
+            write_json_atomic(self.out_dir / SCENARIO_FILE, scenario)
         (self.out_dir / TRACKS_DIR).mkdir(exist_ok=True)
-        self._uav = {int(i): _CsvAppender(uav_track_path(self.out_dir, int(i)), UAV_COLUMNS)
-                     for i in uav_ids}
+        self._uav = {int(i): _CsvAppender(uav_track_path(self.out_dir, int(i)), UAV_COLUMNS,
+                                          resume) for i in uav_ids}
         self._target = {int(j): _CsvAppender(target_track_path(self.out_dir, int(j)),
-                                             TARGET_COLUMNS) for j in target_ids}
-        self._visits = _CsvAppender(self.out_dir / VISITS_FILE, VISIT_COLUMNS)
-        self._events = _CsvAppender(self.out_dir / EVENTS_FILE, EVENT_COLUMNS)
+                                             TARGET_COLUMNS, resume) for j in target_ids}
+        self._visits = _CsvAppender(self.out_dir / VISITS_FILE, VISIT_COLUMNS, resume)
+        self._events = _CsvAppender(self.out_dir / EVENTS_FILE, EVENT_COLUMNS, resume)
         self.finished = False
 
     def uav_sample(self, uav_id: int, s: UavSample) -> None:

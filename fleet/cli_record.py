@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dt", type=float, default=0.25, metavar="S",
                         help="track row period in sim seconds (default 0.25)")
     parser.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    parser.add_argument("--resume", action="store_true",
+                        help="DIR holds this run's partial recording (a restart): keep its "
+                             "rows and go on after them instead of starting over")
 
 
 def parse_udpin(url: str) -> tuple[str, int]:
@@ -84,4 +87,4 @@ def run(args: argparse.Namespace) -> int:
         scenario=scenario, out_dir=args.out, gcs_host=host, gcs_port=port, bus=bus,
         epoch_unix_s=args.epoch if args.epoch is not None else time.time(),
         speedup=args.speedup, dt_s=args.dt, scenario_file=str(args.scenario),
-        plots=not args.no_plots))
+        plots=not args.no_plots, resume=args.resume))

@@ -41,6 +41,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--signing", action="store_true",
                         help="MAVLink 2 signing between every vehicle and its service, with a "
                              "key generated in DIR/sitl (mode 0600)")
+    parser.add_argument("--chaos", type=int, default=None, metavar="SEED",
+                        help="inject faults (SIGKILL, SIGSTOP + SIGCONT) into random children "
+                             "at random moments, from a schedule fixed by SEED (printed at "
+                             "launch); crashed children are restarted as their systemd units "
+                             "would be")
+    parser.add_argument("--chaos-rate", type=float, default=1.0, metavar="N",
+                        help="faults per 100 sim s with --chaos (default 1: 5 in 500 s)")
+    parser.add_argument("--chaos-kinds", default="kill,stop", metavar="K,...",
+                        help="fault kinds with --chaos: kill, stop (default both)")
+    parser.add_argument("--chaos-targets", default="onboard,vehicle,targets,recorder",
+                        metavar="ROLE,...", help="which children --chaos may hit (default all "
+                                                 "four roles)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -53,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--seed must be in [0, 2^63), got {args.seed}")
     if args.zenoh_config is not None and not args.zenoh_config.is_file():
         raise UserError(f"--zenoh-config {args.zenoh_config}: file not found")
+    chaos = _chaos_options(args)
     from fleet.keys import check_fleet_name
 
     try:
@@ -62,7 +75,28 @@ def run(args: argparse.Namespace) -> int:
     return main(sim_config(args.scenario, out=args.out, speedup=args.speedup, seed=args.seed,
                            tlog=args.tlog, plots=not args.no_plots,
                            zenoh_config=args.zenoh_config, start_delay_s=args.start_delay,
-                           fleet=args.fleet, signing=args.signing))
+                           fleet=args.fleet, signing=args.signing, **chaos))
+
+
+def _chaos_options(args: argparse.Namespace) -> dict:
+    from fleet.supervisor import CHAOS_KINDS, CHAOS_ROLES
+
+    if args.chaos is None:
+        return {}
+    if not 0 <= args.chaos < 2**63:
+        raise UserError(f"--chaos must be in [0, 2^63), got {args.chaos}")
+    if not (math.isfinite(args.chaos_rate) and 0.0 <= args.chaos_rate <= 20.0):
+        raise UserError(f"--chaos-rate must be in [0, 20] faults per 100 s, got {args.chaos_rate}")
+    kinds = tuple(k.strip() for k in args.chaos_kinds.split(",") if k.strip())
+    roles = tuple(r.strip() for r in args.chaos_targets.split(",") if r.strip())
+    for name, values, allowed in (("--chaos-kinds", kinds, CHAOS_KINDS),
+                                  ("--chaos-targets", roles, CHAOS_ROLES)):
+        bad = [v for v in values if v not in allowed]
+        if bad or not values:
+            raise UserError(f"{name}: expected some of {', '.join(allowed)}, got "
+                            f"{', '.join(bad) or 'nothing'}")
+    return {"chaos_seed": args.chaos, "chaos_rate_per_100_s": args.chaos_rate,
+            "chaos_kinds": kinds, "chaos_roles": roles}
 
 
 def embedded_file(name: str) -> Path:

@@ -13,8 +13,11 @@ All get the same epoch (a Unix time a few seconds ahead, so that they are all up
 
 The run ends when the recorder has written report.json (it stops by itself at T); the
 vehicles and the target emulator stop at T too (--duration); the onboard services are then
-sent SIGTERM. Any process that dies before its time, or a recorder that does not finish, fails
-the run with a one-line reason; so does a broken safety rule in the report. SIGINT/SIGTERM to
+sent SIGTERM. A child that crashes is restarted as its systemd unit would restart it
+(fleet/supervisor.py) and the run goes on; at the end, a crash that --chaos did not cause or a
+child given up on fails the run with a one-line reason (its report kept), as does a process
+that ends before its time without a crash (exit 0, a clean signal: at once), a recorder that
+does not finish, or a broken safety rule in the report. SIGINT/SIGTERM to
 the launcher stops every child: SIGTERM to its process group, SIGKILL after a grace period,
 recorder last so that it closes a valid partial run directory.
 """
@@ -42,6 +45,8 @@ from autonomy.rundir import REPORT_FILE, SCENARIO_FILE, prepare_run_dir, write_j
 from autonomy.scenario import Scenario
 from autonomy.scenario_load import scenario_to_dict
 from fleet.progress import FleetProgress, result_table
+from fleet.faults_report import append_supervision_events, committed_vs_reported
+from fleet.supervisor import Supervisor, chaos_schedule
 
 SIGNING_KEY_FILE = "mavlink.key"   # in SITL_DIR, with --signing
 SITL_DIR = "sitl"          # generated configs of the run (scenario, zenoh, onboard)
@@ -82,6 +87,12 @@ class LaunchConfig:
     onboard_command: tuple[str, ...] | None = None   # None: `sunpatrol onboard`
     onboard_settings: dict = field(default_factory=dict)  # merged into each onboard.yaml
     signing: bool = False               # MAVLink 2 signing on every vehicle <-> service link
+    chaos_seed: int | None = None       # --chaos SEED: faults from this seed's schedule
+    chaos_rate_per_100_s: float = 1.0   # faults per 100 sim s
+    chaos_kinds: tuple[str, ...] = ("kill", "stop")
+    chaos_roles: tuple[str, ...] = ("onboard", "vehicle", "targets", "recorder")
+    # role -> fleet.supervisor.RestartPolicy; None: the systemd units' (tests shorten them)
+    restart_policies: dict | None = None
     progress_stream: TextIO | None = None
     show_progress: bool = True
 
@@ -99,6 +110,11 @@ class Child:
     signalled: bool = False             # we asked it to stop
     ended_wall_s: float | None = None
     ended_sim_s: float | None = None    # sim time at which it ended
+    uav_id: int | None = None
+    restarts: int = 0
+    chaos_kill: bool = False            # the launcher's --chaos sent this process SIGKILL
+    stopped: bool = False               # SIGSTOPped by --chaos, SIGCONT not sent yet
+    env: dict | None = None
 
     @property
     def pid(self) -> int:
@@ -207,6 +223,18 @@ class Launcher:
         self.timeline: dict[str, float] = {"launch": time.time()}
         self.ports: dict = {}
         self.onboard_ready: set[str] = set()   # services that sent READY=1 (sd_notify)
+        self.supervisor = Supervisor(self, self.chaos_plan())
+
+    def chaos_plan(self) -> list:
+        c = self.config
+        if c.chaos_seed is None:
+            return []
+        ids = [u.id for u in c.scenario.uavs]
+        names = {"onboard": [f"onboard-{i}" for i in ids], "vehicle": [f"vehicle-{i}" for i in ids],
+                 "targets": ["targets"], "recorder": ["recorder"]}
+        return chaos_schedule(c.chaos_seed, names, c.scenario.duration_s,
+                              rate_per_100_s=c.chaos_rate_per_100_s, kinds=c.chaos_kinds,
+                              roles=c.chaos_roles)
 
     # ------------------------------------------------------------ setup
 
@@ -244,21 +272,25 @@ class Launcher:
                 "hub_port": hub_port, "gcs_port": free_port(socket.SOCK_DGRAM),
                 "signing_key": key}
 
-    def _spawn(self, name: str, role: str, argv: list[str], env_extra: dict | None = None) -> Child:
+    def _spawn(self, name: str, role: str, argv: list[str], env_extra: dict | None = None,
+               uav_id: int | None = None) -> Child:
         log_path = self.out / LOGS_DIR / f"{name}.log"
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env_extra or {})}
-        log = open(log_path, "wb")
-        try:
-            popen = subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log,
-                                     stderr=subprocess.STDOUT, env=env, start_new_session=True,
-                                     preexec_fn=_die_with_parent)
-        except OSError as exc:
-            raise LaunchFailed(f"cannot start {name}: {exc.strerror}") from exc
-        finally:
-            log.close()
-        child = Child(name, argv, popen, log_path, role)
+        popen = _popen(name, argv, env, log_path, append=False)
+        child = Child(name, argv, popen, log_path, role, uav_id=uav_id, env=env)
         self.children.append(child)
         return child
+
+    def respawn(self, child: Child, argv: list[str]) -> None:
+        """The same child again (a restart): a new process, its log appended to, not replaced
+        (the crashed process's last lines are what tells why it crashed)."""
+        child.popen = _popen(child.name, argv, child.env or dict(os.environ), child.log_path,
+                             append=True)
+        child.argv = argv
+        child.returncode = None
+        child.signalled = child.chaos_kill = child.stopped = False
+        child.ended_wall_s = child.ended_sim_s = None
+        child.restarts += 1
 
     def _onboard_yaml(self, files: dict, uav_id: int) -> Path:
         c = self.config
@@ -320,11 +352,11 @@ class Launcher:
                 # One timestamp file per vehicle: they share the key, not the file.
                 vehicle += ["--signing-key", str(files["signing_key"]), "--signing-timestamp",
                             str(self.out / SITL_DIR / f"vehicle-{uav.id}.signing-timestamp")]
-            self._spawn(f"vehicle-{uav.id}", "vehicle", vehicle)
+            self._spawn(f"vehicle-{uav.id}", "vehicle", vehicle, uav_id=uav.id)
             self._spawn(f"onboard-{uav.id}", "onboard", [
                 *onboard, "--config", str(self._onboard_yaml(files, uav.id)),
                 "--uav-id", str(uav.id), "--mavlink", f"udpout:127.0.0.1:{port}", *clock],
-                {"NOTIFY_SOCKET": self._notify.path})
+                {"NOTIFY_SOCKET": self._notify.path}, uav_id=uav.id)
         # What ran where, for whoever debugs or attaches a ground station to this run.
         write_json_atomic(self.out / SITL_DIR / "run.json", {
             "epoch_unix_s": self.epoch_unix_s, "speedup": c.speedup, "fleet": c.fleet,
@@ -351,8 +383,9 @@ class Launcher:
             child.ended_wall_s = time.time()
             child.ended_sim_s = self.sim_now_s()
             if usage is not None:
-                child.cpu_s = usage.ru_utime + usage.ru_stime
-                child.max_rss_kb = usage.ru_maxrss
+                # Summed over a restarted child's processes; the peak is the largest of them.
+                child.cpu_s += usage.ru_utime + usage.ru_stime
+                child.max_rss_kb = max(child.max_rss_kb, usage.ru_maxrss)
             ended.append(child)
         return ended
 
@@ -371,6 +404,10 @@ class Launcher:
             # the autopilot and the recording goes on. Emulators and recorder run to T.
             if rc == 0 and (finished_in_time or child.role == "onboard"):
                 continue
+            # A crash (non-zero exit, unclean signal) is restarted as its systemd unit would
+            # be; anything else (exit 0 or SIGTERM before its time) stays a failed run.
+            if self.supervisor.handle_crash(child):
+                continue
             last = _last_line(child.log_path)
             when = f"at t={t:.1f} s" if t >= 0 else "before the start"
             how = f"was killed by {_signal_name(-rc)}" if rc < 0 else f"exited with code {rc}"
@@ -385,6 +422,7 @@ class Launcher:
         for pid, fields in self._notify.receive():
             if pid in onboard and fields.get("READY") == "1":
                 self.onboard_ready.add(onboard[pid])
+                self.supervisor.on_ready(onboard[pid])
             if recorder is not None and pid == recorder.pid:
                 if fields.get("READY") == "1":
                     self.recorder_ready = True
@@ -413,6 +451,8 @@ class Launcher:
             _killpg(child.pid, signal.SIGKILL)   # anything its children left behind
 
     def stop_all(self) -> None:
+        # A SIGSTOPped child would not see its SIGTERM until the grace period ran out.
+        self.supervisor.continue_stopped()
         # Producers first, the recorder last so that it flushes what they sent.
         self.stop_children(("onboard",))
         self.stop_children(("vehicle", "targets"))
@@ -433,6 +473,7 @@ class Launcher:
         T = c.scenario.duration_s
         files = self._prepare()
         self._start_all(files)
+        self.supervisor.started(time.time())
         finish_deadline: float | None = None
         recorder = self.children[0]
         while True:
@@ -441,10 +482,13 @@ class Launcher:
             self._poll_notify()
             ended = self._reap()
             self._check(ended)
+            if self.supervisor.tick() and finish_deadline is not None:
+                # The recorder was restarted after T: it gets its time to finish again.
+                finish_deadline = time.monotonic() + FINISH_TIMEOUT_WALL_S
             if progress is not None and self.status:
                 progress.update({**self.status, "services_ready": len(self.onboard_ready),
                                  "services": len(c.scenario.uavs)})
-            if recorder.returncode is not None:
+            if recorder.returncode == 0 and (self.out / REPORT_FILE).exists():
                 self.timeline["recorder_done"] = time.time()
                 return 0
             now = self.sim_now_s()
@@ -483,6 +527,7 @@ class Launcher:
                          "ended_sim_s": None if child.ended_sim_s is None
                          else round(child.ended_sim_s, 2), "stopped_by_launcher": child.signalled,
                          "max_rss_mb": round(child.max_rss_kb / 1024.0, 1),
+                         "restarts": child.restarts,
                          "vehicle_max_lag_s": _max_lag(child.log_path)
                          if child.role == "vehicle" else None})
         return rows
@@ -500,6 +545,19 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
     except (OSError, AttributeError):
         pass    # not Linux: the children still stop at T by themselves
+
+
+def _popen(name: str, argv: list[str], env: dict, log_path: Path, *,
+           append: bool) -> subprocess.Popen:
+    log = open(log_path, "ab" if append else "wb")
+    try:
+        return subprocess.Popen(argv, stdin=subprocess.DEVNULL, stdout=log,
+                                stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                                preexec_fn=_die_with_parent)
+    except OSError as exc:
+        raise LaunchFailed(f"cannot start {name}: {exc.strerror}") from exc
+    finally:
+        log.close()
 
 
 def _killpg(pgid: int, sig: int) -> None:
@@ -588,6 +646,12 @@ def main(config: LaunchConfig) -> int:
         launcher.stop_requested = signum
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    if launcher.supervisor.chaos:
+        # Printed before anything runs: the seed alone reproduces it.
+        print(f"chaos (seed {config.chaos_seed}): {len(launcher.supervisor.chaos)} faults",
+              file=stream, flush=True)
+        for action in launcher.supervisor.chaos:
+            print(f"  {action.describe()}", file=stream, flush=True)
     began = time.monotonic()
     reason: str | None = None
     code = 0
@@ -624,9 +688,17 @@ def main(config: LaunchConfig) -> int:
         sitl["scenario_file"] = config.scenario_file
         if config.tlog:
             sitl["setpoint_gaps"] = setpoint_gaps(config.out_dir, config.scenario)
+        supervision = launcher.supervisor.report()
+        supervision["visits"] = committed_vs_reported(config.out_dir, config.scenario, report)
+        report["supervision"] = supervision
+        append_supervision_events(config.out_dir, launcher.supervisor.events)
         write_json_atomic(report_path, report)
         if reason is None and sitl.get("safety"):
             reason, code = "safety rule broken: " + "; ".join(sitl["safety"]), EXIT_FAILED
+    if reason is None and launcher.supervisor.failures:
+        # Restarted, the run went on and its report is kept; but a crash nobody asked for is
+        # still a failure to look at, and so is a child given up on.
+        reason, code = launcher.supervisor.failures[0], EXIT_FAILED
     print(result_table(config.scenario, report, processes, wall_s), file=sys.stdout)
     print(f"run directory: {config.out_dir}", file=sys.stdout, flush=True)
     if reason is not None:

@@ -105,12 +105,37 @@ def result_table(scenario: Scenario, report: dict | None, processes: Sequence[di
             lines.append(f"setpoint gaps (sim s): p99 {worst:.2f}, max {longest:.2f}")
         for rule in sitl.get("safety", []):
             lines.append(f"SAFETY: {rule}")
+        lines += faults_block(report.get("supervision"))
     if processes:
         lines.append(f"{'process':<14} {'rc':>4} {'ended t s':>9} {'CPU s':>7} {'RSS MB':>7} "
-                     f"{'lag s':>6}")
+                     f"{'lag s':>6} {'restarts':>8}")
         for p in processes:
             ended = "stopped" if p.get("stopped_by_launcher") else _fmt(p.get("ended_sim_s"), ".1f")
             lines.append(f"{p['name']:<14} {_fmt(p['returncode'], 'd'):>4} {ended:>9} "
                          f"{p['cpu_s']:7.2f} {p['max_rss_mb']:7.1f} "
-                         f"{_fmt(p['vehicle_max_lag_s'], '.2f'):>6}")
+                         f"{_fmt(p['vehicle_max_lag_s'], '.2f'):>6} {p.get('restarts', 0):8d}")
     return "\n".join(lines)
+
+
+def faults_block(sup: dict | None) -> list[str]:
+    """The faults of the run (report.json `supervision`): one line each, and the visit check."""
+    if not sup or not (sup.get("faults") or sup.get("chaos")):
+        return []
+    chaos = sup.get("chaos")
+    head = f"faults ({'chaos seed ' + str(chaos['seed']) if chaos else 'no --chaos'}): "
+    faults = sup.get("faults", [])
+    restarts = sum(sup.get("restarts", {}).values())
+    lines = [head + f"{len(faults)}, restarts {restarts}"
+             + (f", given up: {', '.join(sup['gave_up'])}" if sup.get("gave_up") else "")]
+    lines.append(f"{'t s':>7} {'child':<11} {'fault':<11} {'status':<18} {'down s':>7} "
+                 f"{'restart':>7}")
+    for f in faults:
+        down = "-" if f["down_sim_s"] is None else f"{f['down_sim_s']:.1f}"
+        restart = "gave up" if f["gave_up"] else ("-" if f["restart"] is None else str(f["restart"]))
+        lines.append(f"{f['t_sim_s']:7.1f} {f['child']:<11} {f['cause']:<11} {f['status']:<18} "
+                     f"{down:>7} {restart:>7}")
+    v = sup.get("visits")
+    if v:
+        lines.append(f"visits committed {v['visits_committed']}, reported "
+                     f"{v['visits_reported']}: lost {v['lost']}, duplicated {v['duplicated']}")
+    return lines

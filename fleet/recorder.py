@@ -85,6 +85,7 @@ class RecorderConfig:
     plots: bool = True
     end_grace_wall_s: float = 0.5          # after T: late visit reports still count
     extra_report: dict = field(default_factory=dict)
+    resume: bool = False                   # go on after the rows on disk (recorder_resume.py)
 
 
 class _Notify:
@@ -215,6 +216,8 @@ class FleetRecorder:
         self._last_visit: list[float | None] = [None] * n_t
         self.shadow_entries = [0] * n_u
         self.link_visits = 0
+        self.resumes: list[dict] = []
+        self._events_after_s = -math.inf   # resumed: events up to here are already on disk
 
     # ------------------------------------------------------------ MAVLink side
 
@@ -395,15 +398,73 @@ class FleetRecorder:
             if self.writer is not None:
                 self.writer.uav_sample(spec.id, UavSample(t, p[0], p[1], p[2], heading, speed,
                                                           omega, energy, solar, sunlit))
-            if k and self._at_altitude(k - 1, i) and self._at_altitude(k, i) and \
-                    self.hist[k - 1, i, 7] > 0.5 and not sunlit:
-                self.shadow_entries[i] += 1
         for j, spec in enumerate(s.targets):
             x, y = self._target_position(j, t)
             self.target_xy[k, j] = (x, y)
             if self.writer is not None:
                 self.writer.target_sample(spec.id, TargetSample(t, x, y))
+        self._evaluate_row(k)
+
+    def _evaluate_row(self, k: int) -> None:
+        """What row k adds to the figures (shadow entries, coverage, visits); also the replay
+        of a resumed recorder over the rows it read back."""
+        t = k * self.config.dt_s
+        for i in range(len(self.scenario.uavs)):
+            if k and self._at_altitude(k - 1, i) and self._at_altitude(k, i) and \
+                    self.hist[k - 1, i, 7] > 0.5 and self.hist[k, i, 7] < 0.5:
+                self.shadow_entries[i] += 1
         self._coverage(k, t)
+
+    def resume_from(self, state, now_sim_s: float) -> None:
+        """Take the rows read back from disk (fleet/recorder_resume.py) as written, replay
+        their figures, and seed every series with the last of them, so that the rows nobody
+        recorded while this recorder was down are filled from them to the first new sample."""
+        n = state.rows
+        dt = self.config.dt_s
+        wall = time.monotonic()
+        for k in range(n):
+            for i, rows in enumerate(state.uav_rows):
+                _t, x, y, z, heading, v, omega, energy, solar, sunlit = rows[k]
+                self.hist[k, i] = (x, y, z, v, omega, energy, solar, sunlit, heading)
+            for j, rows in enumerate(state.target_rows):
+                self.target_xy[k, j] = rows[k, 1:3]
+            self._evaluate_row(k)
+        self.rows_written = n
+        for i, rows in enumerate(state.uav_rows):
+            veh = self.vehicles[i]
+            for row in rows[max(0, n - 1):]:
+                t, x, y, z, heading, v, omega, energy, solar, sunlit = row
+                veh.position.add(t, (x, y, z, v * math.cos(heading), v * math.sin(heading)))
+                veh.attitude.add(t, (math.cos(heading), math.sin(heading)))
+                veh.yaw_rate.add(t, (omega,))
+                veh.energy.add(t, (energy,))
+                veh.solar.add(t, (solar,))
+                veh.sunlit.add(t, (sunlit,))
+                veh.last_t_s = t
+            # Not silent yet: wait the usual while for its telemetry before holding values.
+            veh.last_wall_s = wall
+        for j, rows in enumerate(state.target_rows):
+            if not len(rows):
+                continue
+            t, x, y = rows[-1]
+            ve, vn = ((rows[-1, 1:3] - rows[-2, 1:3]) / dt) if len(rows) > 1 else (0.0, 0.0)
+            horizon = self.scenario.duration_s
+            path = np.array([[t, x, y], [t + horizon, x + ve * horizon, y + vn * horizon]])
+            self._target_series[j].append((t, path, (float(ve), float(vn))))
+        self._target_wall_s = wall
+        last_s = (n - 1) * dt if n else -math.inf
+        self._events_after_s = last_s
+        self.resumes.append({"rows_kept": n, "last_row_s": round(max(0.0, last_s), 3),
+                             "resumed_at_s": round(now_sim_s, 3),
+                             "torn_bytes_cut": state.cut_bytes})
+
+    def merge_reported(self, ledger) -> None:
+        """A resumed recorder missed the visit reports sent while it was down: the fleet's
+        ledger (as synced at start and kept since) has them."""
+        with self._lock:
+            for j, spec in enumerate(self.scenario.targets):
+                self._reported[j] = merge_visits([*self._reported[j],
+                                                  *ledger.visits(spec.id)])
 
     def _at_altitude(self, k: int, i: int) -> bool:
         return bool(at_altitude(self.hist[k, i, 2], self.scenario.altitude_m))
@@ -434,7 +495,9 @@ class FleetRecorder:
 
     def _flush_events(self, t_limit_s: float) -> None:
         with self._lock:
-            due = [p for p in self._events if p.t_s <= t_limit_s]
+            # Resumed: what the bus replays from before the restart is on disk already.
+            due = [p for p in self._events if p.t_s <= t_limit_s
+                   and p.t_s > self._events_after_s]
             self._events = [p for p in self._events if p.t_s > t_limit_s]
         if self.writer is not None:
             for p in sorted(due, key=lambda p: (p.t_s, p.event.uav)):
@@ -559,6 +622,10 @@ class FleetRecorder:
             "complete": rows == self.n_rows,
             "reported_max_revisit_s": max((revisit_time(v, T) for v in reported), default=0.0),
             "reported_visits": [len(v) for v in reported],
+            "reported_visit_intervals_s": {
+                str(t.id): [[round(v.start_s, 3), round(v.end_s, 3)] for v in vis]
+                for t, vis in zip(s.targets, reported)},
+            "recorder_resumes": list(self.resumes),
             "visit_reports": link_visits,
             "bus_messages": bus_messages,
             "bus_rejections": bus_rejections,
@@ -606,13 +673,25 @@ def main(config: RecorderConfig) -> int:
         udp.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         udp.bind((config.gcs_host, config.gcs_port))
         udp.setblocking(False)
+        state = None
+        if config.resume and all((config.out_dir / "tracks" / f"uav-{u.id}.csv").exists()
+                                 for u in scenario.uavs):
+            from fleet.recorder_resume import prepare_resume
+            state = prepare_resume(config.out_dir, scenario, config.dt_s)
         with RunWriter(config.out_dir, scenario_to_dict(scenario), [u.id for u in scenario.uavs],
-                       [t.id for t in scenario.targets]) as writer:
+                       [t.id for t in scenario.targets], resume=state is not None) as writer:
             rec = FleetRecorder(config, writer, world)
+            if state is not None:
+                rec.resume_from(state, clock.now_s())
+                print(f"recorder: resumed after {state.rows} rows on disk "
+                      f"(t={max(0, state.rows - 1) * config.dt_s:.2f} s; {state.cut_bytes} torn "
+                      f"bytes cut), now t={clock.now_s():.1f} s", flush=True)
             handlers = Handlers(on_uav_state=rec.on_uav_state, on_claim=rec.on_claim,
                                 on_visit=rec.on_visit, on_target_state=rec.on_target_state,
                                 on_presence=rec.on_presence)
             with FleetBus(config.bus, ObserverRole(), now_s=clock.now_s, handlers=handlers) as bus:
+                if state is not None:
+                    bus.sync()      # the fleet's ledgers: the visit reports it missed
                 notify.send("READY=1\nSTATUS=" + json.dumps(rec.status(clock.now_s())))
                 if config.plots:
                     # matplotlib takes seconds to import: do it while the fleet flies, not after.
@@ -625,6 +704,8 @@ def main(config: RecorderConfig) -> int:
                         _drain(udp, decoder, rec)
                         time.sleep(0.02)
                 rejections = bus.rejection_counter.total
+                if state is not None:
+                    rec.merge_reported(bus.ledger)
             rec.close_open_visits()
             writer.close()
             if not finished:

@@ -63,13 +63,15 @@ def city_file(tmp_path_factory) -> Path:
     return path
 
 
-def launch(city: Path, out: Path, *, speedup: float = 10.0, mode: str = "", tlog: bool = False):
+def launch(city: Path, out: Path, *, speedup: float = 10.0, mode: str = "", tlog: bool = False,
+           extra: list[str] = ()):
     """The launcher in its own process (tests/sim_harness.py: `sunpatrol sim` with the
     stand-in onboard service)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "SUNPATROL_STANDIN": mode}
     cmd = [sys.executable, str(HARNESS), str(city), str(out), repr(speedup), str(STANDIN)]
     if tlog:
         cmd.append("--tlog")
+    cmd += list(extra)
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=env, start_new_session=True)
 
@@ -458,8 +460,10 @@ def test_sim_records_the_fleet_and_leaves_nothing_behind(city_file, tmp_path):
         assert float(cells[9]) == pytest.approx(u["min_clearance_transit_m"], abs=0.05)
 
 
-def test_a_crashing_service_fails_the_run_with_one_line_and_a_valid_partial_directory(
+def test_a_crashing_service_is_restarted_and_still_fails_the_run_with_one_line(
         city_file, tmp_path):
+    # Restarted as its unit would be (tests/test_supervisor.py has the start limit), the run
+    # goes on to T and keeps its report; the crash nobody asked for still fails the run.
     out = tmp_path / "crash"
     proc = launch(city_file, out, speedup=10.0, mode="crash")
     stdout, stderr, seen = communicate_watching(proc, 120)
@@ -467,7 +471,8 @@ def test_a_crashing_service_fails_the_run_with_one_line_and_a_valid_partial_dire
     reason = [ln for ln in stderr.splitlines() if ln.startswith("sunpatrol sim:")]
     assert len(reason) == 1 and "onboard-" in reason[0] and "code 3" in reason[0]
     assert "Traceback" not in stderr
-    assert not (out / "report.json").exists()
+    report = json.loads((out / "report.json").read_text())
+    assert report["supervision"]["unplanned"]
     scenario = json.loads((out / "scenario.json").read_text())
     assert scenario["name"] == "sim-test"
     for uav in (0, 1):
