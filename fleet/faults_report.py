@@ -39,7 +39,9 @@ def committed_vs_reported(out_dir: Path, scenario: Scenario, report: dict) -> di
         n_committed += len(mine)
         n_reported += len(theirs)
         for v in mine:
-            hits = sum(1 for r in theirs if r.start_s <= v.end_s + 1e-6 and r.end_s >= v.start_s - 1e-6)
+            # 1 ms: the report's intervals are rounded to 1 us, a visit can be one instant long.
+            hits = sum(1 for r in theirs
+                       if r.start_s <= v.end_s + 1e-3 and r.end_s >= v.start_s - 1e-3)
             if hits == 0:
                 lost += 1
                 lost_list.append([target.id, round(v.start_s, 2), round(v.end_s, 2)])

@@ -172,6 +172,10 @@ class _Vehicle:
         self.last_wall_s = -math.inf
         self.mode: int | None = None
         self.armed = False
+        self.reboots = 0              # new boots seen (a restarted emulator)
+        self.seed_t_s: float | None = None    # resumed: the last row read back from disk
+        self.first_new_t_s: float | None = None   # resumed: its first new position after it
+        self.step_pending = False
 
 
 @dataclass(frozen=True)
@@ -212,6 +216,10 @@ class FleetRecorder:
         self.hist = np.zeros((self.n_rows, n_u, 9))   # east north up v omega energy solar sunlit heading
         self.target_xy = np.zeros((self.n_rows, n_t, 2))
         self.coverage = np.zeros((self.n_rows, n_t), dtype=bool)
+        # Rows a resumed recorder filled for the time nobody recorded (recorder_resume.py):
+        # they hold no measurement, so no coverage, entry, clearance or separation is read
+        # from them (the vehicles' own building counter still counts).
+        self.filled = np.zeros(self.n_rows, dtype=bool)
         self._open_since = np.full((n_u, n_t), np.nan)
         self._last_visit: list[float | None] = [None] * n_t
         self.shadow_entries = [0] * n_u
@@ -228,9 +236,22 @@ class FleetRecorder:
         v = self.vehicles[i]
         v.last_wall_s = wall_s
         if isinstance(item, gcs.SystemTime):
-            v.boot_offset_s = round(item.unix_s - self.config.epoch_unix_s - item.boot_s, 3)
+            offset = round(item.unix_s - self.config.epoch_unix_s - item.boot_s, 3)
+            if v.position.t and abs(offset - v.boot_offset_s) > 1.0:
+                # A new boot (the emulator was restarted): its first position is a step from
+                # the last one, not a glide from where the dead process last was.
+                v.reboots += 1
+                v.step_pending = True
+            v.boot_offset_s = offset
         elif isinstance(item, gcs.Position):
             t = item.boot_s + v.boot_offset_s
+            if v.seed_t_s is not None and v.first_new_t_s is None and t > v.seed_t_s:
+                v.first_new_t_s = t
+            if v.step_pending and t > v.position.last_t:
+                v.step_pending = False
+                for series in (v.position, v.attitude, v.yaw_rate):
+                    if series.v:
+                        series.add(t - 1e-3, series.v[-1])
             v.position.add(t, (item.east_m, item.north_m, item.up_m, item.vel_east_m_s,
                                item.vel_north_m_s))
             v.last_t_s = max(v.last_t_s, t)
@@ -380,6 +401,8 @@ class FleetRecorder:
     def _write_row(self, k: int) -> None:
         s = self.scenario
         t = k * self.config.dt_s
+        self.filled[k] = any(v.seed_t_s is not None and t > v.seed_t_s + 1e-6 and (
+            v.first_new_t_s is None or t < v.first_new_t_s - 1e-6) for v in self.vehicles)
         for i, (spec, v) in enumerate(zip(s.uavs, self.vehicles)):
             p = v.position.interpolated(t)
             if p is None:
@@ -441,6 +464,7 @@ class FleetRecorder:
                 veh.solar.add(t, (solar,))
                 veh.sunlit.add(t, (sunlit,))
                 veh.last_t_s = t
+                veh.seed_t_s = t
             # Not silent yet: wait the usual while for its telemetry before holding values.
             veh.last_wall_s = wall
         for j, rows in enumerate(state.target_rows):
@@ -474,6 +498,8 @@ class FleetRecorder:
         n_u, n_t = len(s.uavs), len(s.targets)
         cov = np.zeros((n_u, n_t), dtype=bool)
         flying = np.array([self._at_altitude(k, i) for i in range(n_u)], dtype=bool)
+        if self.filled[k]:
+            flying[:] = False
         if n_t and flying.any():
             cov[flying] = coverage_matrix(self.world, self.hist[k, flying, :2],
                                           self.target_xy[k], self.radius[flying])
@@ -547,6 +573,8 @@ class FleetRecorder:
         pos = hist[:, :, :3]
         inside = self.world.inside_building(pos.reshape(-1, 3)).reshape(rows, n_u) if rows else \
             np.zeros((0, n_u), dtype=bool)
+        filled = self.filled[:rows]
+        inside[filled] = False
         entries = np.diff(np.concatenate([np.zeros((1, n_u), dtype=bool), inside]).astype(
             np.int8), axis=0) == 1
         if n_u > 1 and rows:
@@ -558,11 +586,13 @@ class FleetRecorder:
             airborne = pos[:, :, 2] >= s.altitude_m - ALTITUDE_TOLERANCE_M
             both = airborne[:, :, None] & airborne[:, None, :]
             sep[~both] = np.inf
+            sep[filled] = np.inf
             min_sep = sep.min(axis=(0, 2))
         else:
             min_sep = np.full(n_u, np.inf)
         clearance = building_clearance_m(self.world.polygons, self.world.heights_m,
                                          pos.reshape(-1, 3)).reshape(rows, n_u)
+        clearance[filled] = np.inf
         out = []
         for i, (spec, v) in enumerate(zip(s.uavs, self.vehicles)):
             # Take-off, climb, landing and RTL are in the SITL rows: split them from the mission.
@@ -623,9 +653,11 @@ class FleetRecorder:
             "reported_max_revisit_s": max((revisit_time(v, T) for v in reported), default=0.0),
             "reported_visits": [len(v) for v in reported],
             "reported_visit_intervals_s": {
-                str(t.id): [[round(v.start_s, 3), round(v.end_s, 3)] for v in vis]
+                str(t.id): [[round(v.start_s, 6), round(v.end_s, 6)] for v in vis]
                 for t, vis in zip(s.targets, reported)},
             "recorder_resumes": list(self.resumes),
+            "vehicle_reboots": [v.reboots for v in self.vehicles],
+            "filled_rows": int(self.filled[:rows].sum()),
             "visit_reports": link_visits,
             "bus_messages": bus_messages,
             "bus_rejections": bus_rejections,

@@ -91,3 +91,35 @@ def test_a_crash_loop_is_given_up_after_the_start_limit_and_the_run_keeps_its_re
     assert "event=gave_up child=onboard-0" in log
     assert "restarts" in stdout and "faults" in stdout
     assert pids_alive(seen) == []
+
+
+@pytest.mark.slow
+def test_chaos_run_of_the_reference_fleet_finishes_with_every_kill_restarted_and_no_visit_lost(
+        tmp_path):
+    """`sunpatrol sim --chaos 16` (reference-2uav, x20, the real services): seed 16 SIGKILLs a
+    vehicle, the recorder and an onboard service and SIGSTOPs the recorder twice."""
+    import subprocess
+    import sys
+    import time as _time
+
+    out = tmp_path / "chaos"
+    began = _time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "fleet.cli", "sim", "--chaos", "16",
+                           "--speedup", "20", "--no-plots", "--out", str(out)],
+                          capture_output=True, text=True, timeout=240)
+    wall = _time.monotonic() - began
+    print(proc.stdout, proc.stderr[-2000:], f"wall {wall:.1f} s", sep="\n")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "SIGKILL onboard-0" in proc.stderr       # the schedule, printed at launch
+    report = json.loads((out / "report.json").read_text())
+    sup = report["supervision"]
+    kills = [f for f in sup["faults"] if f["cause"] == "chaos-kill"]
+    assert {f["role"] for f in kills} == {"vehicle", "recorder", "onboard"}
+    assert all(f["restart"] is not None and f["back_sim_s"] is not None for f in kills)
+    assert all(f["ready_sim_s"] is not None for f in kills if f["role"] == "onboard")
+    assert not sup["gave_up"] and not sup["unplanned"]
+    assert report["sitl"]["complete"] and report["sitl"]["recorder_resumes"]
+    v = sup["visits"]
+    assert v["visits_committed"] > 0
+    assert v["lost"] == 0 and v["duplicated"] == 0, v
+    assert "faults (chaos seed 16)" in proc.stdout and "lost 0, duplicated 0" in proc.stdout
