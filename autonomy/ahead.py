@@ -16,7 +16,7 @@ suggests computing the next plans before the current intercept ends. Here:
 3. the new plan is flown as the rest of the old one followed by the new one (`bridge`), one
    continuous path on the same step grid, so the tracker never sees a jump. A survey that
    comes a moment after the intercept vertex (the navigator then extends the pursuit; the
-   preparation is kept for the extension) takes the new plan over where it is by then.
+   preparation is kept for the extension) starts the new path then, not at the vertex.
 
 A prepared decision that does not hold is dropped, and the decision is made then, as the
 paper does. Both harnesses (the in-process simulator and the onboard service) use the same
@@ -41,8 +41,8 @@ if TYPE_CHECKING:
 # vertex is where Alg. 1 saw the target; coverage is judged on the harness's own tick (0.25 s
 # in-process; on board a telemetry batch, plus the planner's lead over the last report), and
 # a tracked path lags its plan by a second or so (then the navigator extends the pursuit
-# and keeps the preparation). Two Alg. 1 steps: the vehicle is then about 20 m along the new
-# plan's start; the tracker closes that, or the deviation check replans that one target.
+# and keeps the preparation). Two Alg. 1 steps: the new path then starts late by as much
+# (`bridge`), from a vertex the UAV is at most about 20 m from.
 LATE_SURVEY_S = 2.0
 
 
@@ -112,9 +112,17 @@ def unchanged_choice(prepared: PreparedDecision, last_visit_s: Mapping[int, floa
 
 
 def bridge(old: InterceptPlan, new: InterceptPlan, t_s: float) -> InterceptPlan:
-    """The new plan preceded by what is left of the old one from the step containing t: both
-    share the step grid (the new one starts at the old one's intercept vertex), so the result
-    is one path that `point_at` reads across the switch."""
+    """The new plan as the path to fly from t on. Surveyed before the old plan's end: what is
+    left of the old path from the step containing t, then the new one; both share the step
+    grid (the new one starts at the old one's intercept vertex), so `point_at` reads one path
+    across the switch. Surveyed after it: the new path as it is, started now instead of at
+    the vertex (the UAV, just in view of the old target, is about there; a path started in
+    the past would leave the tracker trailing it by the lateness for the whole leg, as a SITL
+    run at x20 showed)."""
+    late_s = t_s - new.start_t_s
+    if late_s > 0.0:
+        shifted = tuple(replace(p, t_s=p.t_s + late_s) for p in new.path)
+        return replace(new, path=shifted, intercept_t_s=new.intercept_t_s + late_s)
     rest = tuple(p for p in old.path[:-1]
                  if p.t_s + old.step_s > t_s and p.t_s < new.start_t_s)
     return replace(new, path=rest + new.path)

@@ -321,27 +321,15 @@ class Navigator:
         return choose([planned[tid] for tid in cands], self._gammas(t_s, fleet, cands),
                       self.settings.policy, self.ahead_rng)
 
-    def _adopt(self, st: NavigatorState, t_s: float, own: VehicleState, best,
-               by_id: Mapping[int, TargetView], events: list[NavEvent]) -> NavigatorState:
-        """Take the prepared choice over. Its path is planned again from where the UAV really
-        is: one Alg. 1 plan (the cheap part of a decision; the choice among all candidates was
-        the dear one). A path that starts where the UAV is not would leave the tracker
-        trailing it by the survey's lateness for the whole leg (seen in SITL: legs flown 10-20
-        m behind their plan end in 'path ended without a visit'). If that plan fails, the
-        prepared path is flown, bridged from the old one."""
+    def _adopt(self, st: NavigatorState, t_s: float, best,
+               events: list[NavEvent]) -> NavigatorState:
+        """Take the prepared choice over, its path flown on from the old one (`ahead.bridge`:
+        no planning now, so on board the survey's update is as quick as any other)."""
         prepared = st.ahead
-        target = by_id.get(best.target_id)
-        track = target.trajectory if target is not None else prepared.tracks[best.target_id]
-        began = self.clock()
-        fresh = replace(self._plan(own, track), target_id=best.target_id)
-        stats = _count(st.stats, (fresh,), self.clock() - began).plus(NavigatorStats(adopted=1))
-        if fresh.found:
-            best = replace(best, plan=fresh)
-            plan = fresh
-        else:
-            plan = ahead.bridge(st.plan, best.plan, t_s)
-            track = prepared.tracks[best.target_id]
-        return self._chosen(st, t_s, best, track, stats, events, plan, " (planned ahead)")
+        plan = ahead.bridge(st.plan, best.plan, t_s)
+        stats = st.stats.plus(NavigatorStats(adopted=1))
+        return self._chosen(st, t_s, replace(best, plan=plan), prepared.tracks[best.target_id],
+                            stats, events, plan, " (planned ahead)")
 
     def update(self, t_s: float, own: VehicleState, fleet: FleetView,
                targets: Sequence[TargetView]) -> NavigatorOutput:
@@ -380,7 +368,7 @@ class Navigator:
             st, why = self._pursuit_status(st, t_s, own, fleet, by_id, events)
             best = self._takes_over(st, t_s, own, fleet, targets) if why == "surveyed" else None
             if best is not None:
-                st = self._adopt(st, t_s, own, best, by_id, events)
+                st = self._adopt(st, t_s, best, events)
             elif why == "surveyed":
                 st = replace(st, mode=Mode.DECIDE, nn=None, plan=None, plan_track=None,
                              ahead=None)

@@ -100,15 +100,30 @@ def test_the_prepared_decision_is_taken_over_at_the_survey_as_one_continuous_pat
     # across the switch; the vehicle keeps flying the old path until the old intercept.
     times = [p.t_s for p in plan.path]
     assert np.allclose(np.diff(times), plan.step_s)
-    assert plan.path[-len(new.path):] == new.path
-    if t < old.intercept_t_s:
-        assert plan.point_at(t) == old.point_at(t)
+    assert [(p.east_m, p.north_m) for p in plan.path[-len(new.path):]] == \
+        [(p.east_m, p.north_m) for p in new.path]
+    if t <= old.intercept_t_s:
+        assert plan.point_at(t) == (old.point_at(t) if t < old.intercept_t_s else new.path[0])
+        assert plan.point_at(new.path[0].t_s) == new.path[0]
+        assert [p for p in plan.path if p.t_s < new.path[0].t_s] == \
+            [p for p in old.path[:-1] if p.t_s + old.step_s > t]
     else:
-        assert plan.point_at(t) == new.point_at(t)
-    assert plan.point_at(new.path[0].t_s) == new.path[0]
-    assert [p for p in plan.path if p.t_s < new.path[0].t_s] == \
-        [p for p in old.path[:-1] if p.t_s + old.step_s > t]
-    assert plan.intercept_t_s == new.intercept_t_s and plan.target_id == out.nn
+        # Surveyed after the vertex: the new path starts now, not in the past.
+        assert plan.path[0].t_s == t
+    assert plan.intercept_t_s >= new.intercept_t_s and plan.target_id == out.nn
+
+
+def test_a_late_survey_starts_the_prepared_path_then():
+    nav = navigator()
+    world, trajs, s, out = chosen(nav)
+    old = nav.state.plan
+    prepared = nav.prepare(s, FleetView(), views(trajs, 0.0))
+    new = prepared.plans[0]
+    late = ahead.bridge(old, new, new.start_t_s + 1.5)
+    assert late.path[0].t_s == new.start_t_s + 1.5
+    assert late.intercept_t_s == new.intercept_t_s + 1.5
+    assert [(p.east_m, p.north_m, p.speed_m_s) for p in late.path] == \
+        [(p.east_m, p.north_m, p.speed_m_s) for p in new.path]
 
 
 def test_the_choice_at_the_survey_uses_the_visits_of_then():
