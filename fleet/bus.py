@@ -25,6 +25,7 @@ import zenoh
 from autonomy.errors import UserError
 from fleet import codec, keys
 from fleet.claims import ClaimResolution, resolve_claims
+from fleet.bus_open import BusWait, OpenStopped, open_session
 from fleet.codec import DecodeError, Freshness, RejectReason
 from fleet.schema import Claim, Payload, TargetState, UavState, VisitEvent, VisitLog
 from fleet.visits import VisitLedger
@@ -138,8 +139,17 @@ class FleetBus:
     """The process's single zenoh session and everything declared on it (context manager)."""
 
     def __init__(self, config: BusConfig, role: Role, *, now_s: Callable[[], float],
-                 handlers: Handlers | None = None):
+                 handlers: Handlers | None = None, stop: threading.Event | None = None,
+                 on_wait: Callable[[BusWait], None] | None = None,
+                 tick: Callable[[], None] | None = None):
+        """With `stop`, opening waits interruptibly (fleet/bus_open.py): it raises
+        OpenStopped when `stop` is set, reports `on_wait` while it waits, and returns only
+        once the session has a peer or router if connect endpoints are configured. Without
+        it, `zenoh.open` as it is (blocking)."""
         keys.check_fleet_name(config.fleet)
+        self._stop = stop
+        self._on_wait = on_wait or (lambda _: None)
+        self._tick = tick or (lambda: None)
         self.config = config
         self.role = role
         self._now_s = now_s
@@ -169,7 +179,11 @@ class FleetBus:
         self._holds_process_lock = True
         try:
             try:
-                self._session = zenoh.open(zconfig)
+                if self._stop is None:
+                    self._session = zenoh.open(zconfig)
+                else:
+                    self._session = open_session(zconfig, stop=self._stop,
+                                                 on_wait=self._on_wait, tick=self._tick)
             except zenoh.ZError as exc:
                 # Typically a listen port already taken or an address this host does not have.
                 text = str(exc).split(" at /")[0]

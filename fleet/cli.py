@@ -19,6 +19,7 @@ from autonomy.errors import UserError
 COMMANDS: dict[str, str] = {
     "sim": "fleet.cli_sim",
     "record": "fleet.cli_record",
+    "router": "fleet.cli_router",
     "simulate": "autonomy.cli_simulate",
     "evaluate": "autonomy.cli_evaluate",
     "check": "autonomy.cli_check",

@@ -19,7 +19,6 @@ import zenoh
 from busnet import PEER_SCRIPT, REPO, free_port
 
 DEPLOY_ZENOH = REPO / "deploy" / "zenoh"
-ROUTER_SCRIPT = Path(__file__).resolve().parent / "zenoh_router.py"
 # Where the shipped files expect their credentials (systemd LoadCredential= or /etc).
 _CREDENTIAL_DIR = re.compile(r'(/run/credentials/[^/"]+/zenoh-|/etc/sunpatrol/zenoh/)')
 _USRPWD = re.compile(r'user: "[^"]*", password: "[^"]*"')
@@ -77,9 +76,11 @@ class Collector:
 
 
 class Process:
-    """A child process that prints READY when it is up (a router or a stand-in UAV)."""
+    """A child process that prints READY when it is up (a stand-in UAV), or that logs
+    `ready_in_stderr` when it is (`sunpatrol router`: event=ready)."""
 
-    def __init__(self, argv: list[str]):
+    def __init__(self, argv: list[str], ready_in_stderr: str | None = None):
+        self._ready_in_stderr = ready_in_stderr
         # stderr to a file: zenoh logs every refused link, which could fill a pipe.
         self._stderr = tempfile.TemporaryFile("w+")
         self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self._stderr,
@@ -93,6 +94,14 @@ class Process:
 
     def wait_ready(self, timeout_s: float = 15.0) -> None:
         deadline = time.monotonic() + timeout_s
+        while self._ready_in_stderr is not None:
+            if self._ready_in_stderr in self.stderr(tail=None):
+                return
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                text = self.stderr()
+                self.stop()
+                raise AssertionError(f"{self.proc.args} not ready: {text}")
+            time.sleep(0.05)
         while True:
             try:
                 line = self._lines.get(timeout=max(0.0, deadline - time.monotonic()))
@@ -102,11 +111,12 @@ class Process:
             if line == "READY":
                 return
 
-    def stderr(self) -> str:
+    def stderr(self, tail: int | None = 2000) -> str:
         if self._stderr.closed:
             return ""
         self._stderr.seek(0)
-        return self._stderr.read()[-2000:]
+        text = self._stderr.read()
+        return text[-tail:] if tail else text
 
     def stop(self) -> None:
         if self.proc.poll() is None:
@@ -120,8 +130,10 @@ class Process:
 
 
 def router(config_file: Path, listen: str) -> Process:
-    """`zenohd -c config_file` stand-in listening on `listen` (see tests/zenoh_router.py)."""
-    p = Process([sys.executable, str(ROUTER_SCRIPT), str(config_file), listen])
+    """`sunpatrol router --config config_file --listen listen` (fleet/router.py), ready once
+    it logged event=ready. Its stderr has the logfmt lines (login_refused, tls_refused)."""
+    p = Process([sys.executable, "-m", "fleet.cli", "router", "--config", str(config_file),
+                 "--listen", listen], ready_in_stderr="event=ready")
     p.wait_ready()
     return p
 

@@ -23,7 +23,7 @@ import math
 import threading
 import time
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -44,6 +44,9 @@ from autonomy.onboard.state import GuidanceSlot, Reported
 from autonomy.onboard.store import MissionStore, state_dir
 from autonomy.vehicle import UnicycleCommand, VehicleModel
 from autonomy.world import World
+
+if TYPE_CHECKING:
+    from fleet.bus_open import BusWait
 
 STATUS_PERIOD_WALL_S = 5.0
 SETUP_RETRY_WALL_S = 1.0
@@ -149,6 +152,7 @@ class Service:
     # ------------------------------------------------------------------ run
     def run(self) -> int:
         from fleet.bus import BusConfig, FleetBus, Handlers, UavRole
+        from fleet.bus_open import OpenStopped
         cfg = self.config
         z = cfg.zenoh
         bus_config = BusConfig(z.config_file, fleet=z.fleet, listen=z.listen, connect=z.connect,
@@ -166,15 +170,22 @@ class Service:
                                                   airborne=lambda t: self._store_phase(
                                                       "airborne", t)))
         why = "signal"
+        self.log.info("bus_opening", config=z.config_file, fleet=z.fleet)
+        self.lifecycle.status("opening the fleet bus")
         try:
             with FleetBus(bus_config, UavRole(cfg.uav_id), now_s=self.now_s,
-                          handlers=Handlers(on_presence=self.fleet.on_presence)) as bus:
+                          handlers=Handlers(on_presence=self.fleet.on_presence),
+                          stop=self.stop, on_wait=self._bus_waiting,
+                          tick=self.lifecycle.waiting) as bus:
                 self.fleet.attach(bus)
                 self.log.info("bus_open", fleet=z.fleet, session=bus.session_id)
-                bus.sync()
-                self.fleet.restore(self.records.loaded, self.records.store.path)
-                self.warm_up()
                 try:
+                    # Bounded (BusConfig.sync_timeout_s, 2 s): a signal meanwhile is seen
+                    # right after it.
+                    bus.sync()
+                    self.session.check_stop()
+                    self.fleet.restore(self.records.loaded, self.records.store.path)
+                    self.warm_up()
                     why = self._phases()
                 except Stop:
                     why = "signal"
@@ -191,13 +202,28 @@ class Service:
                 self.end(why)
                 self.fleet.detach()
                 self._fleet_summary(bus)
+        except OpenStopped:
+            # Never on the bus, so nothing to end: the vehicle was never commanded.
+            self.lifecycle.stopping("stopped while waiting for the fleet bus")
+            why = "signal (waiting for the fleet bus)"
         finally:
             self.stop.set()
-            self.planner.join(timeout_s=5.0)
+            # The planner thread is a daemon: a decision still running is not waited for
+            # long (systemd's stop, and ours, must stay within seconds).
+            self.planner.join(timeout_s=1.0)
             self.records.close()
             self.link.close()
         self._exit_line(why)
         return 0
+
+    def _bus_waiting(self, wait: BusWait) -> None:
+        """The fleet bus is not up yet (fleet/bus_open.py): say where and why, in the log
+        and in systemd's STATUS=, at growing intervals. READY=1 waits for it."""
+        self.log.warning("waiting_for_fleet_bus", endpoint=wait.endpoint,
+                         waited_s=round(wait.waited_s, 1), attempt=wait.attempt,
+                         reason=wait.reason)
+        self.lifecycle.status(f"waiting for the fleet bus ({wait.endpoint}) for "
+                              f"{wait.waited_s:.0f} s: {wait.reason}")
 
     def _fleet_summary(self, bus) -> None:
         rejections = {r.value: n for r, n in bus.rejections().items() if n}

@@ -25,6 +25,8 @@ from autonomy.onboard.notify import Notifier
 from autonomy.onboard.state import AIRBORNE_M, Reported, VehicleStatus
 
 TAKEOFF_REACHED_FRACTION = 0.95  # of the mission altitude
+WAIT_FIRST_REPORT_S = 3.0       # wall s before the first `waiting_for_autopilot` line
+WAIT_MAX_REPORT_S = 60.0        # ... whose intervals double up to this
 OVERRIDE_GRACE_S = 2.5          # vehicle seconds out of GUIDED (> a heartbeat period) = override
 
 
@@ -111,7 +113,7 @@ class Session:
         return VehicleStatus(self.reported, self.mode_name, self.battery_pct,
                              self.sunlit_report)
 
-    def _check_stop(self) -> None:
+    def check_stop(self) -> None:
         if self.stop.is_set():
             raise Stop()
 
@@ -197,7 +199,7 @@ class Session:
         """Poll the link (sending heartbeats) until condition() or `timeout_s` of sim time."""
         start = self.now_s()
         while not condition():
-            self._check_stop()
+            self.check_stop()
             self.pump()
             t = self.now_s()
             self.heartbeat_due(t, active=False)
@@ -208,15 +210,41 @@ class Session:
             time.sleep(0.005)
         return True
 
+    def _waiting_reason(self, received: int, sent: int) -> str:
+        url = self.config.mavlink_url
+        pinned = self.config.mavlink.autopilot_sysid
+        which = f"autopilot (sysid {pinned})" if pinned is not None else "autopilot"
+        if received:
+            return f"{received} MAVLink frames received, but no HEARTBEAT from an {which}"
+        if url.startswith("udpin"):
+            return f"listening on {url.partition(':')[2]}: nothing received"
+        return f"sent {sent} frames to {url.partition(':')[2]}: no answer"
+
     def connect(self) -> None:
         self.mode_name = "init"
-        self.notifier.status("waiting for the autopilot heartbeat")
-        self.log.info("connecting", url=self.config.mavlink_url)
-        last_reopen = self.wall_s()
+        url = self.config.mavlink_url
+        self.notifier.status(f"waiting for the autopilot heartbeat on {url}")
+        self.log.info("connecting", url=url)
+        began = last_reopen = self.wall_s()
+        received, sent = self.link.received, self.link.sent
+        period = WAIT_FIRST_REPORT_S
+        next_report = began + period
         self.heartbeat = None
         while self.heartbeat is None or self.now_s() - self.last_heartbeat_s > \
                 self.link_timeout_s:
-            self._check_stop()
+            self.check_stop()
+            if self.wall_s() >= next_report:
+                # Said at growing intervals, so the journal shows why there is no READY=1
+                # (or no resume) without flooding it during a long wait.
+                waited = self.wall_s() - began
+                reason = self._waiting_reason(self.link.received - received,
+                                              self.link.sent - sent)
+                self.log.warning("waiting_for_autopilot", url=url, waited_s=round(waited, 1),
+                                 reason=reason)
+                self.notifier.status(f"waiting for the autopilot heartbeat on {url} for "
+                                     f"{waited:.0f} s: {reason}")
+                period = min(2.0 * period, WAIT_MAX_REPORT_S)
+                next_report = self.wall_s() + period
             for msg in self.link.poll():
                 self.handle(msg)
             t = self.now_s()
