@@ -157,13 +157,10 @@ class Run:
                     name="targets")
 
     def router(self, config: Path) -> Proc:
-        """A zenoh router (tests/zenoh_router.py) listening on the run's zenoh port."""
-        proc = Proc([sys.executable, str(REPO / "tests" / "zenoh_router.py"), str(config),
-                     f"tcp/127.0.0.1:{self.zenoh_port}"], name="router")
-        deadline = time.monotonic() + 30.0
-        while "READY" not in proc.lines and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert "READY" in proc.lines, proc.lines
+        """`sunpatrol router` listening on the run's zenoh port."""
+        proc = Proc(SUNPATROL + ["router", "--config", str(config), "--listen",
+                                 f"tcp/127.0.0.1:{self.zenoh_port}"], name="router")
+        proc.wait_event("ready", 30.0)
         return proc
 
     def vehicle(self, uav_id: int, port: int, tlog: Path, gcs_port: int | None = None) -> Proc:

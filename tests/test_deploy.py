@@ -22,13 +22,12 @@ REPO = Path(__file__).resolve().parent.parent
 DEPLOY = REPO / "deploy"
 UNITS = sorted((DEPLOY / "systemd").glob("*.service"))
 SCENARIO = REPO / "config" / "scenarios" / "reference-2uav.yaml"
-ROUTER = Path(__file__).resolve().parent / "zenoh_router.py"
 SYSTEMD_ANALYZE = shutil.which("systemd-analyze")
 needs_systemd = pytest.mark.skipif(SYSTEMD_ANALYZE is None,
                                    reason="systemd-analyze not installed (CI installs systemd)")
 # systemd-analyze security: 0 = fully locked down ... 10 = fully exposed; "OK" is below 4.
 MAX_EXPOSURE = {"sunpatrol-onboard@.service": 2.5, "sunpatrol-vehicle@.service": 2.5,
-                "sunpatrol-targets.service": 2.5}
+                "sunpatrol-targets.service": 2.5, "sunpatrol-router.service": 2.5}
 
 
 def rendered_units(tmp_path: Path) -> list[Path]:
@@ -55,9 +54,9 @@ def unit_settings(path: Path) -> dict[str, list[str]]:
     return settings
 
 
-def test_there_are_the_three_units():
-    assert [u.name for u in UNITS] == ["sunpatrol-onboard@.service", "sunpatrol-targets.service",
-                                       "sunpatrol-vehicle@.service"]
+def test_there_are_the_four_units():
+    assert [u.name for u in UNITS] == ["sunpatrol-onboard@.service", "sunpatrol-router.service",
+                                       "sunpatrol-targets.service", "sunpatrol-vehicle@.service"]
 
 
 @needs_systemd
@@ -343,18 +342,16 @@ def test_services_reach_each_other_through_a_zenoh_router(tmp_path):
     port = _free_port("127.0.0.1")
     router_ep = f"tcp/127.0.0.1:{port}"
     client = DEPLOY / "zenoh" / "router-client.json5"
-    router = subprocess.Popen([sys.executable, str(ROUTER), str(DEPLOY / "zenoh" / "router.json5"),
-                               router_ep], stdout=subprocess.PIPE, text=True)
+    from zenoh_secure import router as start_router
+    router = start_router(DEPLOY / "zenoh" / "router.json5", router_ep)   # sunpatrol router
     fleet = Fleet(tmp_path, "routed")
     try:
-        assert router.stdout.readline().strip() == "READY"
         fleet.targets(client, "--connect", router_ep)
         fleet.uav(client, "--connect", router_ep)
         _observe(fleet, client, None, (router_ep,))
     finally:
         fleet.stop()
-        router.terminate()
-        router.wait(timeout=15)
+        router.stop()
 
 
 @pytest.mark.slow

@@ -125,8 +125,13 @@ def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path
         service.wait_event("resume_in_flight", 30)
         service.wait_event("mission", 30, where=lambda e: len(service.events("mission")) > 1)
         time.sleep(1.0)
+        # In flight: SIGTERM ends it (end action, bus closed) within 5 s (issue 19).
+        sent = time.monotonic()
         service.signal(signal.SIGTERM)
         assert service.wait(30) == 0
+        took = time.monotonic() - sent
+        print(f"in flight: SIGTERM -> exit {took:.2f} s")
+        assert took <= 5.0, took
         time.sleep(0.2)
     finally:
         if session is not None:
@@ -202,6 +207,8 @@ def test_one_service_surveys_notifies_and_ends_by_its_action_on_sigterm(tmp_path
 def test_ready_waits_for_the_autopilot_and_sigterm_without_one_exits_cleanly(tmp_path):
     run = Run.new(tmp_path, 1.0, start_in_s=0.0)
     notify = NotifyListener(tmp_path)
+    # Someone to hear it on the bus: without a peer it waits for the bus, not the autopilot.
+    targets = run.targets()
     service = run.onboard(0, free_udp_port(), run.config("onboard.yaml"), tmp_path / "state",
                           env={"NOTIFY_SOCKET": str(notify.path)})
     try:
@@ -214,6 +221,7 @@ def test_ready_waits_for_the_autopilot_and_sigterm_without_one_exits_cleanly(tmp
         time.sleep(0.2)
     finally:
         service.stop()
+        targets.stop()
         notify.close()
     assert any("STOPPING=1" in m for m in notify.messages)
     assert not any("READY=1" in m for m in notify.messages)

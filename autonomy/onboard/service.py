@@ -170,7 +170,8 @@ class Service:
                                                   airborne=lambda t: self._store_phase(
                                                       "airborne", t)))
         why = "signal"
-        self.log.info("bus_opening", config=z.config_file, fleet=z.fleet)
+        # No log line yet: a bad zenoh file must stay a one-line error. A wait says so
+        # within seconds (waiting_for_fleet_bus).
         self.lifecycle.status("opening the fleet bus")
         try:
             with FleetBus(bus_config, UavRole(cfg.uav_id), now_s=self.now_s,
