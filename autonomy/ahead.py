@@ -26,13 +26,14 @@ the paper's timing. Pure: no clock, no I/O; the rng comes in.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Mapping
 
 from autonomy.choice import Scored
 from autonomy.rrt import InterceptPlan
 from autonomy.trajectory import Trajectory
-from autonomy.vehicle import VehicleState
+from autonomy.vehicle import VehicleState, move
 
 if TYPE_CHECKING:
     from autonomy.navigator import NavigatorState
@@ -44,6 +45,10 @@ if TYPE_CHECKING:
 # and keeps the preparation). Two Alg. 1 steps: the new path then starts late by as much
 # (`bridge`), from a vertex the UAV is at most about 20 m from.
 LATE_SURVEY_S = 2.0
+# A UAV farther than this from where the bridged path has it gets a fresh plan to the chosen
+# target instead: the planner's grid keeps about 1-2 m more than the safety radius from
+# walls, so an offset of a few metres is what a path near a wall can absorb.
+ADOPT_TOLERANCE_M = 3.0
 
 
 @dataclass(frozen=True)
@@ -109,6 +114,19 @@ def unchanged_choice(prepared: PreparedDecision, last_visit_s: Mapping[int, floa
     if any(c == nn and uid < own_id for uid, c in claims.items()):
         return None
     return Scored(nn, plan, 0.0, 0.0)
+
+
+def starts_at(plan: InterceptPlan, own: VehicleState, tolerance_m: float) -> bool:
+    """Does the path have the UAV within `tolerance_m` of where it is at its time?"""
+    point = plan.point_at(own.t_s)
+    if point is None:
+        point = plan.path[0] if plan.path and own.t_s < plan.start_t_s else None
+    if point is None:
+        return False
+    dt = max(0.0, own.t_s - point.t_s)
+    x, y, _ = move(point.east_m, point.north_m, point.heading_rad, point.speed_m_s,
+                   point.yaw_rate_rad_s, dt)
+    return math.hypot(own.east_m - x, own.north_m - y) <= tolerance_m
 
 
 def bridge(old: InterceptPlan, new: InterceptPlan, t_s: float) -> InterceptPlan:

@@ -321,15 +321,47 @@ class Navigator:
         return choose([planned[tid] for tid in cands], self._gammas(t_s, fleet, cands),
                       self.settings.policy, self.ahead_rng)
 
-    def _adopt(self, st: NavigatorState, t_s: float, best,
-               events: list[NavEvent]) -> NavigatorState:
-        """Take the prepared choice over, its path flown on from the old one (`ahead.bridge`:
-        no planning now, so on board the survey's update is as quick as any other)."""
+    def _adopt(self, st: NavigatorState, t_s: float, own: VehicleState, best,
+               by_id: Mapping[int, TargetView], events: list[NavEvent]) -> NavigatorState:
+        """Take the prepared choice over. Its path is flown on from the old one
+        (`ahead.bridge`: no planning now) when the UAV is where that path has it; otherwise
+        (a survey late or early by a tracked path's lag) the chosen target gets one fresh Alg. 1
+        plan from where the UAV is: a path started away from the UAV leaves the tracker
+        cutting toward it, and near walls that is how a UAV enters a safety zone."""
         prepared = st.ahead
         plan = ahead.bridge(st.plan, best.plan, t_s)
         stats = st.stats.plus(NavigatorStats(adopted=1))
-        return self._chosen(st, t_s, replace(best, plan=plan), prepared.tracks[best.target_id],
-                            stats, events, plan, " (planned ahead)")
+        track = prepared.tracks[best.target_id]
+        if not ahead.starts_at(plan, own, ahead.ADOPT_TOLERANCE_M):
+            target = by_id.get(best.target_id)
+            track = target.trajectory if target is not None else track
+            began = self.clock()
+            fresh = replace(self._plan(own, track), target_id=best.target_id)
+            stats = _count(stats, (fresh,), self.clock() - began)
+            if fresh.found:
+                plan = fresh
+        return self._chosen(st, t_s, replace(best, plan=plan), track, stats, events, plan,
+                            " (planned ahead)")
+
+    def will_plan(self, t_s: float, own: VehicleState, fleet: FleetView,
+                  targets: Sequence[TargetView]) -> str:
+        """What an update with these inputs would plan, without planning: "decision" (all
+        candidates), "replan" (one target: a replan, or a prepared choice taken over away from
+        its path), or "" (none). On board the planner predicts its state that far ahead."""
+        st = self.state
+        if st.mode is Mode.DECIDE or (st.mode is Mode.FALLBACK and t_s >= st.retry_at_s):
+            return "decision"
+        if st.mode is not Mode.PURSUE or st.nn is None:
+            return ""
+        by_id = {t.target_id: t for t in targets}
+        _, why = self._pursuit_status(st, t_s, own, fleet, by_id, [])
+        if why == "surveyed":
+            best = self._takes_over(st, t_s, own, fleet, targets)
+            if best is None:
+                return "decision"
+            bridged = ahead.bridge(st.plan, best.plan, t_s)
+            return "" if ahead.starts_at(bridged, own, ahead.ADOPT_TOLERANCE_M) else "replan"
+        return "replan" if why else ""
 
     def update(self, t_s: float, own: VehicleState, fleet: FleetView,
                targets: Sequence[TargetView]) -> NavigatorOutput:
@@ -368,7 +400,7 @@ class Navigator:
             st, why = self._pursuit_status(st, t_s, own, fleet, by_id, events)
             best = self._takes_over(st, t_s, own, fleet, targets) if why == "surveyed" else None
             if best is not None:
-                st = self._adopt(st, t_s, best, events)
+                st = self._adopt(st, t_s, own, best, by_id, events)
             elif why == "surveyed":
                 st = replace(st, mode=Mode.DECIDE, nn=None, plan=None, plan_track=None,
                              ahead=None)

@@ -156,8 +156,10 @@ class PlannerSettings:
     target_knowledge: str = "known"
     target_fix_period_s: float = 10.0
     # Beyond the paper's timing (autonomy.ahead): the decision that follows a visit is made
-    # while flying toward it, from the plan's end; false decides at the survey, as the paper.
-    plan_ahead: bool = True
+    # while flying toward it, from the plan's end; false (the default) decides at the survey,
+    # as the paper. Off by default: measured, it bought nothing in-process and flew worse in
+    # SITL (docs/results.md, docs/performance.md).
+    plan_ahead: bool = False
     # Beyond the paper: Alg. 1's steer and pursuit take a reverse step (the paper's negative
     # speed, "for some sharp turns") only when it ends this much closer than the best forward
     # one; 0 treats +v and -v alike, as the paper's control set does.

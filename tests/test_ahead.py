@@ -160,7 +160,8 @@ def test_in_process_runs_take_prepared_decisions_and_repeat_exactly():
     sc = load_scenario(REPO / "config" / "scenarios" / "reference-2uav.yaml")
     # A deadline the node budget always beats: then nothing but the seed decides (with the
     # default CPU-time deadline, the 1-2 % of plans that reach it may stop a node apart).
-    sc = replace(sc, duration_s=150.0, planner=replace(sc.planner, deadline_s=600.0))
+    sc = replace(sc, duration_s=150.0,
+                 planner=replace(sc.planner, deadline_s=600.0, plan_ahead=True))
     a = simulate(sc, NavigatorPilots(), seed=3)
     b = simulate(sc, NavigatorPilots(), seed=3)
     assert a.planner.prepared > 0 and 0 < a.planner.adopted <= a.planner.prepared
@@ -177,5 +178,5 @@ def test_both_harnesses_draw_from_the_same_stream_per_uav():
     assert uav_rng(7, 0).integers(0, 2**32) != uav_rng(7, 1).integers(0, 2**32)
 
 
-def test_settings_default_plan_ahead_on():
-    assert PlannerSettings().plan_ahead is True
+def test_the_paper_timing_is_the_default():
+    assert PlannerSettings().plan_ahead is False

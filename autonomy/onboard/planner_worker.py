@@ -38,8 +38,15 @@ from autonomy.onboard.log import EventLog
 from autonomy.onboard.state import VISIT_PUBLISH_PERIOD_S, Guidance, GuidanceSlot, Reported
 from autonomy.vehicle import UnicycleCommand, VehicleState, move
 
+PREPARATION_THREAD = "plan-ahead"     # the preparations' thread (service.planner_clock)
+# Wall seconds a preparation sleeps at each clock read, to let the planner and control threads
+# have the GIL: an RRT round is about a millisecond of CPU.
+PREPARATION_YIELD_S = 0.0005
 LEAD_WINDOW = 8                  # updates the planning lead is estimated over
 LEAD_MARGIN = 1.5
+# Wall seconds an update of each kind is taken to need before any was timed: a decision plans
+# every candidate, a replan one target, an update none.
+LEAD_DEFAULT_WALL_S = {"decision": 0.7, "replan": 0.1, "update": 0.005}
 PLANNER_PERIOD_S = DEFAULT_DT_S  # navigator updates (vehicle s), as in `sunpatrol simulate`
 
 
@@ -74,11 +81,11 @@ class PlannerWorker:
         self.beat = beat                  # the watchdog's "planner made progress"
         self._thread: threading.Thread | None = None
         self._run = threading.Event()
-        self._durations = {True: deque(maxlen=LEAD_WINDOW), False: deque(maxlen=LEAD_WINDOW)}
+        self._durations = {kind: deque(maxlen=LEAD_WINDOW) for kind in LEAD_DEFAULT_WALL_S}
         self.updates = 0
         self._last_t_nav = -math.inf
         # Plan-ahead: one preparation at a time, in its own thread (its CPU clock is its own).
-        self._ahead = ThreadPoolExecutor(max_workers=1, thread_name_prefix="plan-ahead")
+        self._ahead = ThreadPoolExecutor(max_workers=1, thread_name_prefix=PREPARATION_THREAD)
         self._preparing: tuple[Future, object] | None = None
         self._end: tuple[object, UnicycleCommand] = (None, UnicycleCommand())
         self.live_decisions = 0         # decisions made at the survey (nothing prepared held)
@@ -123,35 +130,20 @@ class PlannerWorker:
             self.beat()
             time.sleep(max(0.002, period_s / self.config.speedup))
 
-    def _lead_s(self, deciding: bool) -> float:
+    def _lead_s(self, kind: str) -> float:
+        """How far ahead of the report this update plans: the recent median wall time of
+        updates of its kind (LEAD_KINDS) times the speed-up, with a margin."""
         c = self.config.control
-        recent = self._durations[deciding]
+        recent = self._durations[kind]
         # The median, not the worst: decisions are rare (a dozen a mission), so one slow one (the
         # first, a GC pause, a loaded core) would otherwise set a lead the vehicle spends
-        # hovering at every later decision (15 s each at x20, measured). A decision that
+        # hovering at every later decision (15 s each at x20, measured). An update that
         # overruns its lead starts its plan that much late: the tracker then trails the plan by
         # a few metres, and the replan triggers cover worse.
-        worst = statistics.median(recent) if recent else (0.7 if deciding else 0.05)
-        lead = LEAD_MARGIN * worst * self.config.speedup
-        return min(c.planning_lead_max_s, max(c.planning_lead_min_s if deciding else 0.0,
-                                              lead))
-
-    def _decides_now(self, last: dict[int, float], t_nav: float) -> bool:
-        """Will this update run a decision (all candidates' plans)? DECIDE, a FALLBACK retry
-        that is due, or a PURSUE whose NN has just been surveyed."""
-        st = self.navigator.state
-        if st.mode is Mode.DECIDE:
-            return True
-        if st.mode is Mode.FALLBACK:
-            return t_nav >= st.retry_at_s
-        if st.mode is Mode.PURSUE and st.nn is not None:
-            seen = last.get(st.nn)
-            if st.plan is None or (seen is not None and seen >= st.chosen_at_s):
-                return True
-            # A smaller id claims our NN too: the navigator will give it up and choose again.
-            return any(target == st.nn and uid < self.config.uav_id
-                       for uid, target in self.fleet.live_claims().items())
-        return False
+        typical = statistics.median(recent) if recent else LEAD_DEFAULT_WALL_S[kind]
+        lead = LEAD_MARGIN * typical * self.config.speedup
+        floor = c.planning_lead_min_s if kind == "decision" else 0.0
+        return min(c.planning_lead_max_s, max(floor, lead))
 
     def plan_once(self) -> None:
         """One navigator update; guidance into the slot."""
@@ -166,20 +158,20 @@ class PlannerWorker:
         watching = self.fleet.open_visit_ids() | {
             tid for tid, end in last.items() if end >= now - 1.5 * VISIT_PUBLISH_PERIOD_S}
         last.update({tid: now for tid in watching})
-        deciding = self._decides_now(last, max(now + self._lead_s(True), self._last_t_nav))
-        if deciding and self.navigator.state.ahead is not None:
-            # A prepared decision taken over is as quick as any update: no decision lead.
-            here = VehicleState(t_s=now, east_m=rep.east_m, north_m=rep.north_m,
-                                up_m=self.config.altitude_m, heading_rad=rep.heading_rad)
-            deciding = not self.navigator.takes_over(
-                now, here, FleetView(self.fleet.peers(now), last), self.fleet.targets(now))
-        lead = self._lead_s(deciding)
+        # What will this update plan? Judged now, from the report brought up to now: a replan
+        # (one target, ~50 ms of wall time, a second of flight at x20) must start where the
+        # vehicle will be when it is done, not where it was (replans planned "now" started in
+        # the past and the tracker trailed every new path).
+        kind = self.navigator.will_plan(now, self._predicted(rep, cmd, now),
+                                        FleetView(self.fleet.peers(now), last),
+                                        self.fleet.targets(now))
+        lead = self._lead_s(kind or "update")
         # Never back in time: a plan made for t_nav must not be judged at an earlier time.
         t_nav = max(now + lead, self._last_t_nav)
         self._last_t_nav = t_nav
         last.update({tid: t_nav for tid in watching})
         st = self.navigator.state
-        if deciding and not self.navigator.settings.plan_ahead:
+        if kind == "decision" and not self.navigator.settings.plan_ahead:
             # The paper's timing: hover while deciding, so that the start the plans are made
             # from is where the vehicle really is when they take over, however long the
             # decision takes. No claim while choosing: the old NN is surveyed or yielded.
@@ -187,27 +179,24 @@ class PlannerWorker:
             own = VehicleState(t_s=t_nav, east_m=rep.east_m, north_m=rep.north_m,
                                up_m=self.config.altitude_m, heading_rad=rep.heading_rad)
         else:
-            dt = max(0.0, t_nav - rep.t_s)
-            x, y, h = move(rep.east_m, rep.north_m, rep.heading_rad, cmd.speed_m_s,
-                           cmd.yaw_rate_rad_s, dt)
-            own = VehicleState(t_s=t_nav, east_m=x, north_m=y, up_m=self.config.altitude_m,
-                               heading_rad=h, speed_m_s=cmd.speed_m_s,
-                               yaw_rate_rad_s=cmd.yaw_rate_rad_s)
+            own = self._predicted(rep, cmd, t_nav)
         targets = self.fleet.targets(t_nav)
         fleet = FleetView(self.fleet.peers(t_nav), last)
         self._collect_preparation()
         began = self.wall_s()
         adopted_before = self.navigator.stats.adopted
+        plans_before = self.navigator.stats.plans
         out = self.navigator.update(t_nav, own, fleet, targets)
         took = self.wall_s() - began
         adopted = self.navigator.stats.adopted > adopted_before
-        planned = any(e.kind.value in ("chose", "replanned", "plan_failed") for e in out.events)
-        if planned and not adopted:
-            self._durations[True].append(took)
-            if any(e.kind.value in ("chose", "plan_failed") for e in out.events):
-                self.live_decisions += 1
+        kinds = {e.kind.value for e in out.events}
+        if kinds & {"chose", "plan_failed"} and not adopted:
+            self._durations["decision"].append(took)
+            self.live_decisions += 1
+        elif "replanned" in kinds or (adopted and self.navigator.stats.plans > plans_before):
+            self._durations["replan"].append(took)
         else:
-            self._durations[False].append(took)
+            self._durations["update"].append(took)
         self.updates += 1
         self._start_preparation(own, fleet, targets)
         st = self.navigator.state
@@ -224,6 +213,15 @@ class PlannerWorker:
         for e in out.events:
             self.log.info("nav_" + e.kind.value, t_s=e.t_s, target=e.target_id,
                           detail=e.detail, took_wall_s=took, lead_s=lead)
+
+    def _predicted(self, rep: Reported, cmd: UnicycleCommand, t_s: float) -> VehicleState:
+        """The reported state brought to t along the command last sent."""
+        dt = max(0.0, t_s - rep.t_s)
+        x, y, h = move(rep.east_m, rep.north_m, rep.heading_rad, cmd.speed_m_s,
+                       cmd.yaw_rate_rad_s, dt)
+        return VehicleState(t_s=t_s, east_m=x, north_m=y, up_m=self.config.altitude_m,
+                            heading_rad=h, speed_m_s=cmd.speed_m_s,
+                            yaw_rate_rad_s=cmd.yaw_rate_rad_s)
 
     # ------------------------------------------------------------------ plan-ahead
     def _start_preparation(self, own: VehicleState, fleet: FleetView,

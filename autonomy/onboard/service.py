@@ -37,7 +37,7 @@ from autonomy.onboard.log import EventLog
 from autonomy.onboard.mavlink_link import FlightMode, MavlinkLink, Result
 from autonomy.onboard.notify import Notifier
 from autonomy.onboard.participant import FleetParticipant
-from autonomy.onboard.planner_worker import PlannerWorker
+from autonomy.onboard.planner_worker import PREPARATION_THREAD, PREPARATION_YIELD_S, PlannerWorker
 from autonomy.onboard.records import StateRecords
 from autonomy.onboard.session import LinkLost, Session, SessionHooks, Stop, open_link
 from autonomy.onboard.state import GuidanceSlot, Reported
@@ -82,7 +82,7 @@ class Service:
         self.navigator = Navigator(self.spec.id, self.world, self.model,
                                    self.spec.footprint_radius_m, scenario.planner, rng,
                                    config=NavigatorConfig(deviation_tolerance_m=30.0),
-                                   grid_source=self.grid_cache)
+                                   grid_source=self.grid_cache, clock=planner_clock)
         self.slot = GuidanceSlot()
         # Built in run(): they need the state directory (the link's signing timestamp too).
         self.link: MavlinkLink | None = None
@@ -373,6 +373,17 @@ class Service:
                       result=result.name)
         self._store_phase(f"ended:{action.value}", self.now_s())
         self._publish_state(self.now_s(), force=True)
+
+
+def planner_clock() -> float:
+    """The planner's clock on board: the calling thread's CPU time (the deadline then does
+    not depend on the speed-up or the machine's load). A plan-ahead preparation, which runs
+    beside the planner thread, gives up the GIL for a moment at each of its clock reads (one
+    per RRT round): two CPU-bound threads otherwise starved the planner's updates by
+    seconds of vehicle time at x20."""
+    if threading.current_thread().name.startswith(PREPARATION_THREAD):
+        time.sleep(PREPARATION_YIELD_S)
+    return time.thread_time()
 
 
 def main(config: OnboardConfig) -> int:
