@@ -125,7 +125,7 @@ def main(config: EvaluateConfig) -> int:
         print(format_table(summary))
         print(f"\n{len(config.seeds)} seeds ({config.seeds[0]}..{config.seeds[-1]}) per "
               f"scenario and policy; max rev = the mission's max over targets of eq. 12; "
-              f"plan times are wall clock with {config.workers} worker(s); gap = max "
+              f"plan times are the planning thread's CPU time ({config.workers} worker(s)); gap = max "
               f"revisit counting the start and end (max_gap_with_ends_s), bound = a lower "
               f"bound on it (autonomy.bound), ratio = gap mean / bound; shadow s = mean over "
               f"runs of the most any UAV spent in shadow; final min Wh = lowest battery at T.")
