@@ -1,19 +1,14 @@
 """The emulated ArduCopter-like autopilot: modes, arming, commands -> ACKs, GUIDED setpoints ->
-(v, omega), failsafes, parameters. No sockets, no clock: sim time comes in with every call.
+(v, omega), the mission protocol and AUTO, failsafes, parameters. No sockets, no clock: sim
+time comes in with every call. The guidance laws are in sim_bridge.guidance, the mission store
+and protocol in sim_bridge.mission, AUTO in sim_bridge.auto_mode.
 
-The guidance laws (docs/emulator.md has the same in prose), with h the heading, K_* the UNI_*
-gains and every output clamped to the unicycle limits of eq. 2:
-
-* velocity target: v = projection of the horizontal velocity on the heading (negative = backing
-  up; in the body frame simply the forward component); omega = the target yaw rate if given,
-  else K_yaw * (target yaw - h) if a yaw is given, else K_yaw * (direction of the velocity - h).
-  A body-frame target (vx forward, vy 0, yaw_rate) therefore sets (v, omega) exactly.
-* position target: with e the bearing to the target minus h, the vehicle drives forwards when
-  the target is ahead (|e| < 90 deg) and backwards when it is behind:
-  v = min(K_pos * distance, V_max) * cos(e), omega = K_yaw * e (or e - 180 deg backing up);
-  within WP_RADIUS_M it stops (and turns to the target yaw if one was given).
-* altitude: climb = K_alt * (target up - up), from takeoff, position targets and RTL; the last
-  tick (error within the climb limit x dt) lands exactly on the target height.
+Modes as ArduCopter (ArduCopter/mode.h, mode.cpp): a mode change that cannot be made is
+MAV_RESULT_FAILED with "Mode change to X failed: why" (GCS_Common.cpp _set_mode_common,
+Copter::mode_change_failed); a mode number this emulator does not fly is refused as by a
+build without it ("No such mode N"). There is no pilot, so the hold modes (LOITER, POSHOLD,
+ALT_HOLD, BRAKE, STABILIZE) all hold position and height; SMART_RTL is refused as ArduCopter
+refuses it when no return path was recorded (mode_smart_rtl.cpp init).
 """
 
 from __future__ import annotations
@@ -23,64 +18,35 @@ from dataclasses import dataclass, replace
 
 from autonomy.scenario import Pose
 from autonomy.vehicle import UnicycleCommand, VehicleModel, VehicleState, wrap_angle
-from sim_bridge.messages import (
-    Cmd, CommandAckOut, CommandIn, FlightMode, HeartbeatIn, IgnoredIn, Inbound, LandedState,
-    MessageIntervalOut, MissionCountOut, MissionRequestListIn, Outbound, ParamRequestListIn,
-    ParamRequestReadIn, ParamSetIn, ParamValueOut, RejectedIn, Result, Sender, SendMessageOut,
-    SetModeIn, SetpointIn, Severity, StatusTextOut, SystemStatus, TargetFrame, TimesyncIn,
-    TimesyncOut,
+from sim_bridge.auto_mode import AutoRunner
+from sim_bridge.guidance import (
+    TAKEOFF_DONE_M, GuidedTarget, HoldTarget, PositionTarget, ReturnHome, TakeoffTarget,
+    VelocityTarget, climb_to, goto, rtl_height_m, velocity,
 )
+from sim_bridge.messages import (
+    ARDUCOPTER_MODE_NAMES, SMART_RTL_MODE, Cmd, CommandAckOut, CommandIn, FlightMode,
+    HeartbeatIn, IgnoredIn, Inbound, LandedState, MessageIntervalOut, MissionClearAllIn,
+    MissionCountIn, MissionCurrentOut, MissionItemIn, MissionRequestIn, MissionRequestListIn,
+    MissionSetCurrentIn, MissionState, Outbound, ParamRequestListIn, ParamRequestReadIn,
+    ParamSetIn, ParamValueOut, RejectedIn, Result, Sender, SendMessageOut, SetModeIn,
+    SetpointIn, Severity, StatusTextOut, SystemStatus, TargetFrame, TimesyncIn, TimesyncOut,
+)
+from sim_bridge.mission import MissionProtocol, MissionStore, home_item
+from sim_bridge.setpoints import setpoint_target
 from sim_bridge.params import (
     J_PER_WH, BatteryFailsafeAction, GcsFailsafeAction, ParamStore,
 )
 from sim_bridge.telemetry import Home, MsgId, TelemetrySchedule
 
+__all__ = ["Autopilot", "HoldTarget", "PositionTarget", "TakeoffTarget", "VelocityTarget"]
+
 FORCE_DISARM_MAGIC = 21196          # ArduPilot's param2 value that forces a disarm in flight
 CUSTOM_MODE_ENABLED = 1             # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 AIRBORNE_M = 0.05                   # above this the vehicle counts as flying
-TAKEOFF_DONE_M = 0.2                # takeoff complete within this of the target altitude
 MAX_ALTITUDE_M = 1000.0
 MAX_INTERVAL_US = 60e6              # SET_MESSAGE_INTERVAL: slowest stream accepted
 MIN_INTERVAL_US = 1e3
 INFO_MESSAGES = {MsgId.AUTOPILOT_VERSION}        # on request only, never streamed
-
-
-@dataclass(frozen=True)
-class PositionTarget:
-    east_m: float
-    north_m: float
-    up_m: float
-    heading_rad: float | None = None
-    feedforward_m_s: tuple[float, float] | None = None   # pos+vel: velocity feed-forward
-    received_s: float = 0.0
-
-
-@dataclass(frozen=True)
-class VelocityTarget:
-    """World frame (east, north, up) or, with `body_frame`, (forward, left, up)."""
-
-    east_m_s: float
-    north_m_s: float
-    up_m_s: float
-    heading_rad: float | None
-    yaw_rate_rad_s: float | None
-    body_frame: bool
-    received_s: float
-
-
-@dataclass(frozen=True)
-class HoldTarget:
-    """Stop and hover (after takeoff, a guided timeout or an unusable setpoint)."""
-
-    up_m: float | None = None
-
-
-@dataclass(frozen=True)
-class TakeoffTarget:
-    up_m: float
-
-
-GuidedTarget = PositionTarget | VelocityTarget | HoldTarget | TakeoffTarget
 
 
 @dataclass
@@ -96,6 +62,15 @@ class Counters:
     guided_timeouts: int = 0
     gcs_failsafes: int = 0
     battery_failsafes: int = 0
+    mode_changes_failed: int = 0
+
+
+# Modes that hold where they are: no pilot sticks here, so LOITER, POSHOLD and ALT_HOLD (whose
+# pilot would fly it) and BRAKE (which stops first) all come to the same hover.
+HOLD_MODES = {FlightMode.STABILIZE, FlightMode.ALT_HOLD, FlightMode.LOITER, FlightMode.POSHOLD,
+              FlightMode.BRAKE}
+# allows_arming() in ArduCopter/mode.h: AUTO only with AUTO_OPTIONS bit 0 (default off).
+NOT_ARMABLE = {FlightMode.RTL, FlightMode.LAND, FlightMode.BRAKE, FlightMode.AUTO}
 
 
 class Autopilot:
@@ -103,7 +78,7 @@ class Autopilot:
 
     def __init__(self, sysid: int, params: ParamStore, schedule: TelemetrySchedule,
                  home: Home, start: Pose, base_model: VehicleModel, dt_s: float = 0.1,
-                 speedup: float = 1.0):
+                 speedup: float = 1.0, home_mission_item=None):
         self.sysid = sysid
         self.dt_s = dt_s                # the physics tick the commands are held for
         self.speedup = speedup          # sim seconds per wall second (a config value)
@@ -115,8 +90,10 @@ class Autopilot:
         self.mode = FlightMode.STABILIZE
         self.armed = False
         self.target: GuidedTarget = HoldTarget()
-        self.rtl_landing = False
-        self.rtl_up_m = 0.0             # the height RTL returns at (set on entering RTL)
+        self.rtl = ReturnHome(0.0)      # replaced on entering RTL
+        self.mission = MissionStore(home_mission_item or home_item(0.0, 0, 0))
+        self.mission_protocol = MissionProtocol(self.mission, speedup)
+        self.auto = AutoRunner(self.mission, home)
         self.battery_empty = False
         self.battery_failsafe = False
         self.gcs_failsafe = False
@@ -142,11 +119,22 @@ class Autopilot:
     def landed_state(self, state: VehicleState) -> LandedState:
         if state.up_m <= AIRBORNE_M:
             return LandedState.ON_GROUND
-        if self.mode == FlightMode.LAND or (self.mode == FlightMode.RTL and self.rtl_landing):
+        if self.landing():
             return LandedState.LANDING
         if self.mode == FlightMode.GUIDED and isinstance(self.target, TakeoffTarget):
             return LandedState.TAKEOFF
         return LandedState.IN_AIR
+
+    def landing(self) -> bool:
+        """Coming down to land: LAND, RTL's descent, a mission's LAND or RTL descent."""
+        return (self.mode == FlightMode.LAND
+                or (self.mode == FlightMode.RTL and self.rtl.landing)
+                or (self.mode == FlightMode.AUTO and self.auto.landing))
+
+    def mission_status(self) -> tuple[int, int, MissionState, bool]:
+        """MISSION_CURRENT: seq, total (without home), state, whether the mode flies it."""
+        seq, total, state = self.mission.status()
+        return seq, total, state, self.mode == FlightMode.AUTO
 
     def system_status(self) -> SystemStatus:
         if self.battery_empty:
@@ -202,9 +190,16 @@ class Autopilot:
             return [self._param_value(index)]
         if isinstance(msg, ParamSetIn):
             return self._param_set(msg)
-        if isinstance(msg, MissionRequestListIn):
-            # No mission storage: an empty list keeps ground stations from retrying.
-            return [MissionCountOut(msg.sender, msg.mission_type)]
+        if isinstance(msg, (MissionRequestListIn, MissionCountIn, MissionItemIn, MissionRequestIn,
+                            MissionClearAllIn, MissionSetCurrentIn)):
+            if getattr(msg, "target_component", 0) not in (0, 1):
+                self.counters.not_for_us += 1
+                return []
+            running = self.mode == FlightMode.AUTO and self.armed
+            out = self.mission_protocol.handle(msg, t_s, running)
+            if isinstance(msg, MissionSetCurrentIn) and out:
+                out += self._mission_jumped(state)
+            return out
         if isinstance(msg, TimesyncIn):
             if msg.tc1 == 0:
                 return [TimesyncOut(int(t_s * 1e9), msg.ts1)]
@@ -248,9 +243,14 @@ class Autopilot:
         if c == Cmd.NAV_TAKEOFF:
             return self._takeoff(p[6], state)
         if c == Cmd.NAV_LAND:
-            return self._set_mode(FlightMode.LAND, state), []
+            return self._set_mode(FlightMode.LAND, state)
         if c == Cmd.NAV_RETURN_TO_LAUNCH:
-            return self._set_mode(FlightMode.RTL, state), []
+            return self._set_mode(FlightMode.RTL, state)
+        if c == Cmd.DO_SET_MISSION_CURRENT:
+            seq = _as_int(p[0])
+            if seq is None or not self.mission_protocol.set_current(seq):
+                return Result.DENIED, []
+            return Result.ACCEPTED, [MissionCurrentOut(seq), *self._mission_jumped(state)]
         if c == Cmd.REQUEST_MESSAGE:
             msg_id = _as_int(p[0])
             if msg_id is None or not self.schedule.known(msg_id):
@@ -285,7 +285,7 @@ class Autopilot:
                 why = "inside a building"
             elif state.energy_j <= 0.0:
                 why = "battery empty"
-            elif self.mode in (FlightMode.RTL, FlightMode.LAND):
+            elif self.mode in NOT_ARMABLE:
                 why = f"mode {self.mode.name} not armable"
             if why is not None:
                 return Result.DENIED, [StatusTextOut(Severity.CRITICAL, f"Arm: {why}")]
@@ -305,21 +305,53 @@ class Autopilot:
     def _set_mode_request(self, base_mode: int, custom: float,
                           state: VehicleState) -> tuple[Result, list[Outbound]]:
         mode_num = _as_int(custom)
-        if not base_mode & CUSTOM_MODE_ENABLED or mode_num is None \
-                or mode_num not in FlightMode._value2member_map_:
+        if not base_mode & CUSTOM_MODE_ENABLED or mode_num is None:
             return Result.DENIED, []
-        return self._set_mode(FlightMode(mode_num), state), []
+        if mode_num not in FlightMode._value2member_map_:
+            self.counters.mode_changes_failed += 1
+            name = ARDUCOPTER_MODE_NAMES.get(mode_num)
+            if mode_num == SMART_RTL_MODE:
+                # ModeSmartRTL::init fails when no return path was recorded; this emulator
+                # records none (as SRTL_POINTS = 0), so it always fails, as ArduCopter does.
+                text = f"Mode change to {name} failed: init failed"
+            else:
+                text = f"No such mode {mode_num}"[:50]
+            return Result.FAILED, [StatusTextOut(Severity.WARNING, text)]
+        return self._set_mode(FlightMode(mode_num), state)
 
-    def _set_mode(self, mode: FlightMode, state: VehicleState) -> Result:
-        if mode == FlightMode.GUIDED and self.mode != FlightMode.GUIDED:
+    def _set_mode(self, mode: FlightMode, state: VehicleState) -> tuple[Result, list[Outbound]]:
+        if mode == self.mode:
+            return Result.ACCEPTED, []
+        extra: list[Outbound] = []
+        if mode == FlightMode.AUTO:
+            why = self._auto_refusal(state)
+            if why is not None:
+                self.counters.mode_changes_failed += 1
+                return Result.FAILED, [StatusTextOut(Severity.WARNING,
+                                                     f"Mode change to AUTO failed: {why}")]
+            extra = self.auto.start(state, self.params)
+        if mode == FlightMode.GUIDED:
             self.target = HoldTarget(state.up_m)
-        if mode == FlightMode.RTL and self.mode != FlightMode.RTL:
-            self.rtl_landing = False
-            # As ArduCopter: climb to RTL_ALT first (never down to it), then fly home level.
-            # Flying home at patrol height ran failsafe RTLs into buildings.
-            self.rtl_up_m = max(state.up_m, self.params["RTL_ALT"] / 100.0)
+        if mode == FlightMode.RTL:
+            self.rtl = ReturnHome(rtl_height_m(state, self.params))
         self.mode = mode
-        return Result.ACCEPTED
+        return Result.ACCEPTED, extra
+
+    def _auto_refusal(self, state: VehicleState) -> str | None:
+        """Why ModeAuto::init would fail (ArduCopter/mode_auto.cpp), or None."""
+        if not self.mission.has_mission():
+            return "init failed"
+        if self.armed and state.up_m <= AIRBORNE_M and \
+                self.auto.first_nav_command() != Cmd.NAV_TAKEOFF:
+            return "Auto: Missing Takeoff Cmd"
+        return None
+
+    def _mission_jumped(self, state: VehicleState) -> list[Outbound]:
+        """A new current item while AUTO flies: fly it from now (AP_Mission::set_current_cmd)."""
+        if self.mode != FlightMode.AUTO:
+            return []
+        self.mission.state = MissionState.ACTIVE
+        return self.auto.start(state, self.params)[1:]     # MISSION_CURRENT already sent
 
     def _takeoff(self, alt_m: float, state: VehicleState) -> tuple[Result, list[Outbound]]:
         if self.mode != FlightMode.GUIDED or not self.armed:
@@ -340,40 +372,17 @@ class Autopilot:
             return []
         self.controller = msg.sender
         self.counters.setpoints += 1
-        t_s = state.t_s
         if msg.frame == TargetFrame.UNSUPPORTED or (msg.position_m is None
                                                     and msg.velocity_m_s is None):
             # ArduCopter stops on frames / mask combinations it cannot fly (incl. accel-only).
             self.counters.setpoints_rejected += 1
             self.target = HoldTarget(state.up_m)
             return []
-        body = msg.frame in (TargetFrame.BODY, TargetFrame.BODY_OFFSET)
-        heading = msg.heading_rad
-        if heading is not None and body:
-            heading = wrap_angle(state.heading_rad + heading)
-        velocity = msg.velocity_m_s
-        world_velocity = velocity
-        if velocity is not None and body:
-            world_velocity = _rotate(velocity, state.heading_rad)
-        if msg.position_m is not None:
-            pe, pn, pu = msg.position_m
-            if msg.frame == TargetFrame.LOCAL_OFFSET:
-                pe, pn, pu = pe + state.east_m, pn + state.north_m, pu + state.up_m
-            elif body:
-                re, rn, ru = _rotate((pe, pn, pu), state.heading_rad)
-                pe, pn, pu = re + state.east_m, rn + state.north_m, ru + state.up_m
-            if abs(pe) > 1e7 or abs(pn) > 1e7 or not -10.0 <= pu <= MAX_ALTITUDE_M:
-                self.counters.setpoints_rejected += 1
-                self.target = HoldTarget(state.up_m)
-                return []
-            ff = (world_velocity[0], world_velocity[1]) if world_velocity is not None else None
-            self.target = PositionTarget(pe, pn, max(0.0, pu), heading, ff, t_s)
-            return []
-        assert velocity is not None
-        # A body-frame velocity stays in the body frame: "forward" keeps meaning forward as
-        # the unicycle turns (ArduCopter fixes it in the earth frame at receipt instead).
-        self.target = VelocityTarget(velocity[0], velocity[1], velocity[2], heading,
-                                     msg.yaw_rate_rad_s, body, t_s)
+        target = setpoint_target(msg, state)
+        if target is None:
+            self.counters.setpoints_rejected += 1
+            target = HoldTarget(state.up_m)
+        self.target = target
         return []
 
     # --- per tick -----------------------------------------------------------------------------
@@ -382,23 +391,27 @@ class Autopilot:
         events: list[Outbound] = []
         model = self.model()
         p = self.params
+        dt = self.dt_s
         if not self.armed:
             sink = -model.max_climb_rate_m_s if state.up_m > 0.0 else 0.0
             return UnicycleCommand(0.0, 0.0, sink), events
         if self.mode == FlightMode.LAND:
             return UnicycleCommand(0.0, 0.0, -model.max_climb_rate_m_s), events
         if self.mode == FlightMode.RTL:
-            return self._rtl(state, model), events
+            return self.rtl.command(state, self.home.east_m, self.home.north_m, model, p,
+                                    dt), events
+        if self.mode == FlightMode.AUTO:
+            return self.auto.control(state, model, p, dt)
         if self.mode != FlightMode.GUIDED:
-            return UnicycleCommand(0.0, 0.0, 0.0), events
+            return UnicycleCommand(0.0, 0.0, 0.0), events      # HOLD_MODES
         target = self.target
         if isinstance(target, TakeoffTarget):
-            climb = self._climb_to(target.up_m, state, model)
+            climb = climb_to(target.up_m, state, model, p, dt)
             if abs(target.up_m - state.up_m) < TAKEOFF_DONE_M:
                 self.target = HoldTarget(target.up_m)
             return UnicycleCommand(0.0, 0.0, climb), events
         if isinstance(target, HoldTarget):
-            climb = 0.0 if target.up_m is None else self._climb_to(target.up_m, state, model)
+            climb = 0.0 if target.up_m is None else climb_to(target.up_m, state, model, p, dt)
             return UnicycleCommand(0.0, 0.0, climb), events
         timeout = p["GUID_TIMEOUT"]
         if isinstance(target, VelocityTarget):
@@ -408,74 +421,14 @@ class Autopilot:
                 events.append(StatusTextOut(Severity.WARNING,
                                             "Guided timeout: stopping, holding"))
                 return UnicycleCommand(0.0, 0.0, 0.0), events
-            return self._velocity(target, state), events
+            return velocity(target, state, p), events
         # PositionTarget
         ff = target.feedforward_m_s
         if ff is not None and state.t_s - target.received_s > timeout:
             self.target = target = replace(target, feedforward_m_s=None)
             ff = None
-        return self._goto(target.east_m, target.north_m, target.up_m, target.heading_rad, ff,
-                          state, model), events
-
-    def _climb_to(self, up_m: float, state: VehicleState, model: VehicleModel) -> float:
-        error = up_m - state.up_m
-        limit = model.max_climb_rate_m_s
-        if abs(error) <= limit * self.dt_s:
-            # Finish on the target height exactly instead of approaching it forever: the
-            # planner's altitude z is where the world answers sun queries fastest.
-            return error / self.dt_s
-        return max(-limit, min(limit, self.params["UNI_ALT_P"] * error))
-
-    def _velocity(self, target: VelocityTarget, state: VehicleState) -> UnicycleCommand:
-        h = state.heading_rad
-        a, b = target.east_m_s, target.north_m_s
-        if target.body_frame:
-            v, bearing = a, math.atan2(b, a)            # forward, left: bearing from the nose
-        else:
-            v, bearing = a * math.cos(h) + b * math.sin(h), wrap_angle(math.atan2(b, a) - h)
-        k_yaw = self.params["UNI_YAW_P"]
-        if target.yaw_rate_rad_s is not None:
-            omega = target.yaw_rate_rad_s
-        elif target.heading_rad is not None:
-            omega = k_yaw * wrap_angle(target.heading_rad - h)
-        elif math.hypot(a, b) > 1e-6:
-            omega = k_yaw * bearing
-        else:
-            omega = 0.0
-        return UnicycleCommand(v, omega, target.up_m_s)
-
-    def _goto(self, east_m: float, north_m: float, up_m: float, heading_rad: float | None,
-              feedforward: tuple[float, float] | None, state: VehicleState,
-              model: VehicleModel) -> UnicycleCommand:
-        p = self.params
-        h = state.heading_rad
-        de, dn = east_m - state.east_m, north_m - state.north_m
-        dist = math.hypot(de, dn)
-        climb = self._climb_to(up_m, state, model)
-        k_yaw = p["UNI_YAW_P"]
-        if dist < p["WP_RADIUS_M"]:
-            omega = 0.0 if heading_rad is None else k_yaw * wrap_angle(heading_rad - h)
-            return UnicycleCommand(0.0, omega, climb)
-        e = wrap_angle(math.atan2(dn, de) - h)
-        cos_e = math.cos(e)
-        steer = e if cos_e >= 0.0 else wrap_angle(e - math.pi)
-        v = min(p["UNI_POS_P"] * dist, model.max_speed_m_s) * cos_e
-        if feedforward is not None:
-            v += feedforward[0] * math.cos(h) + feedforward[1] * math.sin(h)
-        return UnicycleCommand(v, k_yaw * steer, climb)
-
-    def _rtl(self, state: VehicleState, model: VehicleModel) -> UnicycleCommand:
-        home = self.home
-        if not self.rtl_landing:
-            if math.hypot(home.east_m - state.east_m,
-                          home.north_m - state.north_m) < self.params["WP_RADIUS_M"]:
-                self.rtl_landing = True
-            elif state.up_m < self.rtl_up_m - TAKEOFF_DONE_M:
-                return UnicycleCommand(0.0, 0.0, self._climb_to(self.rtl_up_m, state, model))
-            else:
-                return self._goto(home.east_m, home.north_m, self.rtl_up_m, None, None, state,
-                                  model)
-        return UnicycleCommand(0.0, 0.0, -model.max_climb_rate_m_s)
+        return goto(target.east_m, target.north_m, target.up_m, target.heading_rad, ff,
+                    state, model, p, dt), events
 
     def after_step(self, prev: VehicleState, state: VehicleState,
                    in_building: bool) -> list[Outbound]:
@@ -507,7 +460,7 @@ class Autopilot:
             self.counters.battery_failsafes += 1
             mode = FlightMode.RTL if action == BatteryFailsafeAction.RTL else FlightMode.LAND
             if self.mode not in (FlightMode.LAND, mode):
-                self._set_mode(mode, state)
+                events += self._set_mode(mode, state)[1]
             events.append(StatusTextOut(Severity.CRITICAL,
                                         f"Battery failsafe {pct:.0f}%: {mode.name}"))
         gcs_action = GcsFailsafeAction(int(p["FS_GCS_ENABLE"]))
@@ -520,19 +473,14 @@ class Autopilot:
             mode = {GcsFailsafeAction.RTL: FlightMode.RTL, GcsFailsafeAction.HOLD:
                     FlightMode.LOITER, GcsFailsafeAction.LAND: FlightMode.LAND}[gcs_action]
             if self.mode != FlightMode.LAND:
-                self._set_mode(mode, state)
+                events += self._set_mode(mode, state)[1]
             events.append(StatusTextOut(Severity.CRITICAL, f"GCS failsafe: {mode.name}"))
-        if self.armed and prev.up_m > AIRBORNE_M and not airborne and self.mode in (
-                FlightMode.LAND, FlightMode.RTL):
+        if self.armed and prev.up_m > AIRBORNE_M and not airborne and self.landing():
             self.armed = False
             events.append(StatusTextOut(Severity.INFO, "Landed: disarming"))
-        return events
-
-
-def _rotate(v: tuple[float, float, float], heading_rad: float) -> tuple[float, float, float]:
-    """(forward, left, up) in the body-yaw frame -> (east, north, up)."""
-    c, s = math.cos(heading_rad), math.sin(heading_rad)
-    return (v[0] * c - v[1] * s, v[0] * s + v[1] * c, v[2])
+            if self.mode == FlightMode.AUTO:
+                events += self.auto.touchdown(state, p)     # the LAND / RTL item is done
+        return events + self.mission_protocol.update(state.t_s)
 
 
 def _as_int(value: float) -> int | None:

@@ -33,6 +33,7 @@ from sim_bridge.autopilot import Autopilot
 from sim_bridge.clock import SimClock
 from sim_bridge.mavlink_codec import Decoder, Encoder, GeoFrame
 from sim_bridge.messages import Outbound, Severity, StatusTextOut
+from sim_bridge.mission import home_item
 from sim_bridge.params import ParamStore, param_defs
 from sim_bridge.urls import check_url
 from sim_bridge.telemetry import (
@@ -238,8 +239,12 @@ class Emulator:
         self.schedule = TelemetrySchedule(config.rates_hz)
         start = self.uav.start
         self.home = Home(start.east_m, start.north_m, 0.0)
-        self.autopilot = Autopilot(config.sysid, self.params, self.schedule, self.home, start,
-                                   vehicle_model(self.uav), config.dt_s, clock.speedup)
+        home_lat, home_lon = self.geo.to_latlon(self.home.east_m, self.home.north_m)
+        self.autopilot = Autopilot(
+            config.sysid, self.params, self.schedule, self.home, start, vehicle_model(self.uav),
+            config.dt_s, clock.speedup,
+            home_item(scenario.origin.alt_m + self.home.up_m, int(round(home_lat * 1e7)),
+                      int(round(home_lon * 1e7))))
         self.links: list[Link] = []
         self.encoders: list[Encoder] = []
         self.decoders: list[Decoder] = []
@@ -352,7 +357,7 @@ class Emulator:
                                       self.clock.unix_time_s(st.t_s), st, ap.mode, ap.armed,
                                       ap.landed_state(st), ap.system_status(), self.home,
                                       battery, ap.in_building, ap.counters.building_entries,
-                                      self.rejected_frames)
+                                      self.rejected_frames, ap.mission_status())
         return self._snapshot
 
     @property

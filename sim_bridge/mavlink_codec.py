@@ -22,9 +22,10 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from autonomy.mavlink_signing import LinkSigning, Verifier
 from autonomy.scenario import GeoOrigin
+from sim_bridge import mission_codec
 from sim_bridge.messages import (
     CommandAckOut, CommandIn, FlightMode, HeartbeatIn, IgnoredIn, Inbound, MessageIntervalOut,
-    MissionCountOut, MissionRequestListIn, Outbound, ParamRequestListIn, ParamRequestReadIn,
+    MissionCurrentOut, Outbound, ParamRequestListIn, ParamRequestReadIn,
     ParamSetIn, ParamValueOut, RejectedIn, Sender, SendMessageOut, SetModeIn, SetpointIn,
     StatusTextOut,
     TargetFrame, TimesyncIn, TimesyncOut,
@@ -113,6 +114,7 @@ CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
                 | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST)
 FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (0 << 8) | 255    # "4.5.0 official", ArduCopter-like
 NAMED_SOLAR = b"SOLAR_W"
@@ -252,8 +254,8 @@ class Decoder:
                                       m.param_index)
         if kind == "PARAM_SET":
             return ParamSetIn(sender, m.target_system, _param_name(m.param_id), m.param_value)
-        if kind == "MISSION_REQUEST_LIST":
-            return MissionRequestListIn(sender, m.target_system, m.mission_type)
+        if kind in mission_codec.MISSION_MESSAGES:
+            return mission_codec.decode(kind, m, sender, self.geo)
         if kind == "TIMESYNC":
             return TimesyncIn(sender, m.tc1, m.ts1)
         return IgnoredIn(sender, kind)
@@ -336,6 +338,7 @@ class Encoder:
             MsgId.BATTERY_STATUS: self._battery, MsgId.AUTOPILOT_VERSION: self._version,
             MsgId.HOME_POSITION: self._home, MsgId.EXTENDED_SYS_STATE: self._ext_state,
             MsgId.NAMED_VALUE_FLOAT: self._named_values,
+            MsgId.MISSION_CURRENT: self._mission_current,
         }
 
     def _pack(self, msg) -> bytes:
@@ -468,6 +471,10 @@ class Encoder:
             out.append(self._pack(m))
         return out
 
+    def _mission_current(self, s: Snapshot) -> bytes:
+        seq, total, state, mode = s.mission
+        return self._pack(mission_codec.mission_current(seq, total, int(state), mode))
+
     def _home(self, s: Snapshot) -> bytes:
         h = s.home
         lat, lon = self.geo.to_latlon(h.east_m, h.north_m)
@@ -488,6 +495,11 @@ class Encoder:
     def reply(self, out: Outbound, snap: Snapshot) -> list[bytes]:
         if isinstance(out, SendMessageOut):
             return self.stream(MsgId(out.message_id), snap)
+        if isinstance(out, MissionCurrentOut):
+            return [self._pack(mission_codec.current_out(out, snap.mission))]
+        msg = mission_codec.encode(out)
+        if msg is not None:
+            return [self._pack(msg)]
         return [self._reply(out)]
 
     def _reply(self, out: Outbound) -> bytes:
@@ -505,9 +517,6 @@ class Encoder:
         if isinstance(out, MessageIntervalOut):
             return self._pack(mavlink.MAVLink_message_interval_message(out.message_id,
                                                                        out.interval_us))
-        if isinstance(out, MissionCountOut):
-            return self._pack(mavlink.MAVLink_mission_count_message(
-                out.target.sysid, out.target.compid, 0, out.mission_type))
         if isinstance(out, TimesyncOut):
             return self._pack(mavlink.MAVLink_timesync_message(out.tc1, out.ts1))
         raise TypeError(f"not an outbound message: {out!r}")

@@ -12,13 +12,66 @@ from enum import Enum, IntEnum
 
 
 class FlightMode(IntEnum):
-    """ArduCopter custom_mode numbers."""
+    """The ArduCopter custom_mode numbers this emulator flies (ArduCopter/mode.h)."""
 
     STABILIZE = 0
+    ALT_HOLD = 2
+    AUTO = 3
     GUIDED = 4
     LOITER = 5
     RTL = 6
     LAND = 9
+    POSHOLD = 16
+    BRAKE = 17
+
+
+# Every ArduCopter mode number (ArduCopter/mode.h, Mode::Number), for the refusal texts: a mode
+# ArduCopter has but this emulator cannot fly is refused as by a build without it.
+ARDUCOPTER_MODE_NAMES = {
+    0: "STABILIZE", 1: "ACRO", 2: "ALT_HOLD", 3: "AUTO", 4: "GUIDED", 5: "LOITER", 6: "RTL",
+    7: "CIRCLE", 9: "LAND", 11: "DRIFT", 13: "SPORT", 14: "FLIP", 15: "AUTOTUNE", 16: "POSHOLD",
+    17: "BRAKE", 18: "THROW", 19: "AVOID_ADSB", 20: "GUIDED_NOGPS", 21: "SMART_RTL",
+    22: "FLOWHOLD", 23: "FOLLOW", 24: "ZIGZAG", 25: "SYSTEMID", 26: "AUTOROTATE",
+    27: "AUTO_RTL", 28: "TURTLE",
+}
+SMART_RTL_MODE = 21
+
+
+class MissionType(IntEnum):
+    """MAV_MISSION_TYPE."""
+
+    MISSION = 0
+    FENCE = 1
+    RALLY = 2
+    ALL = 255
+
+
+class MissionResult(IntEnum):
+    """MAV_MISSION_RESULT (the `type` of MISSION_ACK)."""
+
+    ACCEPTED = 0
+    ERROR = 1
+    UNSUPPORTED_FRAME = 2
+    UNSUPPORTED = 3
+    NO_SPACE = 4
+    INVALID = 5
+    INVALID_PARAM1 = 6
+    INVALID_PARAM2 = 7
+    INVALID_PARAM5_X = 11
+    INVALID_PARAM6_Y = 12
+    INVALID_PARAM7 = 13
+    INVALID_SEQUENCE = 14
+    DENIED = 15
+    OPERATION_CANCELLED = 16
+
+
+class MissionState(IntEnum):
+    """MISSION_STATE (MISSION_CURRENT.mission_state)."""
+
+    NO_MISSION = 1
+    NOT_STARTED = 2
+    ACTIVE = 3
+    COMPLETE = 5
 
 
 class LandedState(IntEnum):
@@ -64,10 +117,13 @@ class Severity(IntEnum):
 class Cmd(IntEnum):
     """MAV_CMD values the autopilot implements."""
 
+    NAV_WAYPOINT = 16
     NAV_RETURN_TO_LAUNCH = 20
     NAV_LAND = 21
     NAV_TAKEOFF = 22
     DO_SET_MODE = 176
+    DO_CHANGE_SPEED = 178
+    DO_SET_MISSION_CURRENT = 224
     COMPONENT_ARM_DISARM = 400
     GET_MESSAGE_INTERVAL = 510
     SET_MESSAGE_INTERVAL = 511
@@ -171,6 +227,74 @@ class MissionRequestListIn:
 
 
 @dataclass(frozen=True)
+class MissionItem:
+    """One stored mission item. The wire values (frame, x, y, z) are kept as received so a
+    download returns exactly what was uploaded; the codec adds the local position: east/north
+    None when lat/lon are both 0 (ArduPilot: "here"), up_m above home."""
+
+    command: int
+    frame: int
+    params: tuple[float, float, float, float]
+    x: int
+    y: int
+    z: float
+    autocontinue: int
+    east_m: float | None
+    north_m: float | None
+    up_m: float
+
+
+@dataclass(frozen=True)
+class MissionCountIn:
+    sender: Sender
+    target_system: int
+    target_component: int
+    count: int
+    mission_type: int
+
+
+@dataclass(frozen=True)
+class MissionItemIn:
+    """MISSION_ITEM_INT (or the float MISSION_ITEM, converted). `problem` is the
+    MAV_MISSION_RESULT the codec found converting it (bad frame, bad value), else None."""
+
+    sender: Sender
+    target_system: int
+    target_component: int
+    seq: int
+    mission_type: int
+    current: int
+    item: MissionItem | None
+    problem: int | None = None
+
+
+@dataclass(frozen=True)
+class MissionRequestIn:
+    sender: Sender
+    target_system: int
+    target_component: int
+    seq: int
+    mission_type: int
+    is_int: bool           # MISSION_REQUEST_INT (else the deprecated MISSION_REQUEST)
+
+
+@dataclass(frozen=True)
+class MissionClearAllIn:
+    sender: Sender
+    target_system: int
+    target_component: int
+    mission_type: int
+
+
+@dataclass(frozen=True)
+class MissionSetCurrentIn:
+    sender: Sender
+    target_system: int
+    target_component: int
+    seq: int
+
+
+@dataclass(frozen=True)
 class TimesyncIn:
     sender: Sender
     tc1: int
@@ -193,8 +317,9 @@ class RejectedIn:
 
 
 Inbound = (HeartbeatIn | CommandIn | SetModeIn | SetpointIn | ParamRequestListIn
-           | ParamRequestReadIn | ParamSetIn | MissionRequestListIn | TimesyncIn | IgnoredIn
-           | RejectedIn)
+           | ParamRequestReadIn | ParamSetIn | MissionRequestListIn | MissionCountIn
+           | MissionItemIn | MissionRequestIn | MissionClearAllIn | MissionSetCurrentIn
+           | TimesyncIn | IgnoredIn | RejectedIn)
 
 
 # --- outbound replies / events (telemetry streams are built from a Snapshot) --------------------
@@ -238,6 +363,47 @@ class SendMessageOut:
 class MissionCountOut:
     target: Sender
     mission_type: int
+    count: int = 0
+
+
+@dataclass(frozen=True)
+class MissionAckOut:
+    target: Sender
+    result: MissionResult
+    mission_type: int
+
+
+@dataclass(frozen=True)
+class MissionRequestOut:
+    """MISSION_REQUEST_INT: send item `seq` of an upload."""
+
+    target: Sender
+    seq: int
+    mission_type: int
+
+
+@dataclass(frozen=True)
+class MissionItemOut:
+    """A stored item for a download; `as_int` picks MISSION_ITEM_INT or MISSION_ITEM."""
+
+    target: Sender
+    seq: int
+    item: MissionItem
+    current: bool
+    mission_type: int
+    as_int: bool = True
+
+
+@dataclass(frozen=True)
+class MissionCurrentOut:
+    """MISSION_CURRENT now (the answer to MISSION_SET_CURRENT, or a change of item)."""
+
+    seq: int
+
+
+@dataclass(frozen=True)
+class MissionItemReachedOut:
+    seq: int
 
 
 @dataclass(frozen=True)
@@ -247,4 +413,5 @@ class TimesyncOut:
 
 
 Outbound = (CommandAckOut | StatusTextOut | ParamValueOut | MessageIntervalOut | SendMessageOut
-            | MissionCountOut | TimesyncOut)
+            | MissionCountOut | MissionAckOut | MissionRequestOut | MissionItemOut
+            | MissionCurrentOut | MissionItemReachedOut | TimesyncOut)

@@ -19,6 +19,7 @@ class MsgId(IntEnum):
     SYS_STATUS = 1
     SYSTEM_TIME = 2
     GPS_RAW_INT = 24
+    MISSION_CURRENT = 42
     ATTITUDE = 30
     LOCAL_POSITION_NED = 32
     GLOBAL_POSITION_INT = 33
@@ -36,6 +37,7 @@ DEFAULT_RATES_HZ: dict[MsgId, float] = {
     MsgId.SYS_STATUS: 1.0,
     MsgId.SYSTEM_TIME: 1.0,
     MsgId.GPS_RAW_INT: 1.0,
+    MsgId.MISSION_CURRENT: 1.0,
     MsgId.ATTITUDE: 4.0,
     MsgId.LOCAL_POSITION_NED: 4.0,
     MsgId.GLOBAL_POSITION_INT: 4.0,
@@ -124,6 +126,8 @@ class Snapshot:
     in_building: bool
     building_entries: int
     rejected_frames: int
+    # MISSION_CURRENT: (seq, total without home, MissionState, whether the mode flies it)
+    mission: tuple = (0, 0, 1, False)
 
 
 class TelemetrySchedule:

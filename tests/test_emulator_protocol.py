@@ -305,7 +305,7 @@ def test_ack_codes_over_command_int_and_set_mode(city_file):
         assert gs.wait_mode(GUIDED) is not None
         gs.mav.set_mode_send(gs.target_system, ML.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 99)
         ack = gs.recv("COMMAND_ACK", condition=lambda m: m.command == ML.MAV_CMD_DO_SET_MODE)
-        assert ack.result == DENIED
+        assert ack.result == ML.MAV_RESULT_FAILED           # as ArduCopter: "No such mode"
         bat = gs.recv("BATTERY_STATUS")
         assert bat.battery_remaining == 0
         assert bat.charge_state == ML.MAV_BATTERY_CHARGE_STATE_EMERGENCY

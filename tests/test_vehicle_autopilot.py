@@ -256,7 +256,9 @@ def test_guided_timeout_stops_after_the_parameter():
 def test_ack_results():
     ap, state = make_autopilot()
     assert command(ap, state, 22, 0, 0, 0, 0, 0, 0, 10.0) == Result.TEMPORARILY_REJECTED
-    assert command(ap, state, 176, 1, 17) == Result.DENIED          # no such mode here
+    # A mode ArduCopter has but this emulator does not fly: FAILED, as a build without it.
+    assert command(ap, state, 176, 1, 1) == Result.FAILED           # ACRO
+    assert command(ap, state, 176, 1, 99) == Result.FAILED          # no such mode at all
     assert command(ap, state, 176, 0, 4) == Result.DENIED           # custom mode flag missing
     assert command(ap, state, 31337) == Result.UNSUPPORTED
     assert command(ap, state, 400, 1, inside=True) == Result.DENIED
@@ -308,7 +310,7 @@ def test_rtl_climbs_to_rtl_alt_in_place_then_flies_home_level_and_lands(rtl_alt_
     for _ in range(int(120.0 / 0.1)):
         away_m = math.hypot(state.east_m - x0, state.north_m - y0)
         moved_low |= away_m > 0.5 and state.up_m < expect_up_m - 0.5 and ap.armed \
-            and not ap.rtl_landing
+            and not ap.rtl.landing
         state = fly(ap, state, 0.1)
         top_m = max(top_m, state.up_m)
     assert not moved_low, "it left before reaching its RTL height"
