@@ -601,3 +601,11 @@ def test_emulator_ticks_are_the_shared_step(tmp_path):
     finally:
         emu.close()
         sink.close()
+
+
+def test_mission_enums_match_pymavlink():
+    from sim_bridge.messages import MissionResult, MissionState
+    for r in MissionResult:
+        assert getattr(mavlink, f"MAV_MISSION_{r.name}") == r.value
+    for s in MissionState:
+        assert getattr(mavlink, f"MISSION_STATE_{s.name}") == s.value
