@@ -35,7 +35,7 @@ from sim_bridge.mavlink_codec import Decoder, Encoder, GeoFrame
 from sim_bridge.messages import Outbound, Severity, StatusTextOut
 from sim_bridge.mission import home_item
 from sim_bridge.params import ParamStore, param_defs
-from sim_bridge.urls import check_url
+from sim_bridge.urls import check_url, serial_device
 from sim_bridge.telemetry import (
     Home, MsgId, Snapshot, TelemetrySchedule, battery_report, battery_voltage_v,
 )
@@ -110,16 +110,20 @@ class Link:
         check_url(url)
         self.url = url
         self.datagram = url.startswith("udp")
-        host = url.partition(":")[2].rpartition(":")[0]
-        try:
-            socket.getaddrinfo(host, None)
-        except OSError as exc:
-            # mavutil would swallow this on every send and the vehicle would talk to no one.
-            raise UserError(f"cannot resolve the host of MAVLink link {url!r}: {exc}") from exc
+        self.serial = serial_device(url)          # (device, baud) or None
+        if self.serial is None:
+            host = url.partition(":")[2].rpartition(":")[0]
+            try:
+                socket.getaddrinfo(host, None)
+            except OSError as exc:
+                # mavutil would swallow this on every send and the vehicle would talk to no one.
+                raise UserError(f"cannot resolve the host of MAVLink link {url!r}: {exc}") \
+                    from exc
         if url.startswith(("udpin:", "udp:")):
             _check_udp_port_free(url)
+        device, baud = self.serial if self.serial is not None else (url, 115200)
         try:
-            self.conn = mavutil.mavlink_connection(url, source_system=sysid,
+            self.conn = mavutil.mavlink_connection(device, baud=baud, source_system=sysid,
                                                    source_component=1)
         except (OSError, ValueError) as exc:
             raise UserError(f"cannot open MAVLink link {url!r}: {exc}") from exc
@@ -131,6 +135,8 @@ class Link:
         return self.conn.fd
 
     def read(self) -> list[bytes]:
+        if self.serial is not None:
+            return self._read_serial()
         if not self.datagram:
             return self._read_stream()
         out = []
@@ -139,6 +145,20 @@ class Link:
                 data = self.conn.recv()
             except OSError:
                 break
+            if not data:
+                break
+            self.bytes_in += len(data)
+            out.append(bytes(data))
+        return out
+
+    def _read_serial(self) -> list[bytes]:
+        # pyserial opened with timeout=0: read() returns what is waiting, b"" when nothing.
+        out: list[bytes] = []
+        for _ in range(MAX_DATAGRAMS_PER_POLL):
+            try:
+                data = self.conn.port.read(4096)
+            except (OSError, ValueError):
+                break                   # a device gone away: the link goes quiet
             if not data:
                 break
             self.bytes_in += len(data)
@@ -180,7 +200,7 @@ class Link:
         return out
 
     def write(self, frame: bytes) -> None:
-        if self.dead or (not self.datagram and self.conn.port is None):
+        if self.dead or (not self.datagram and self.serial is None and self.conn.port is None):
             return
         self.bytes_out += len(frame)
         try:
@@ -190,7 +210,7 @@ class Link:
 
     def close(self) -> None:
         conn = self.conn
-        if not self.datagram and conn.port is None:
+        if not self.datagram and self.serial is None and conn.port is None:
             # mavutil's close() assumes a live connection; a tcpin link still has its listener.
             listen = getattr(conn, "listen", None)
             if listen is not None:

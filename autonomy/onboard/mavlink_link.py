@@ -35,12 +35,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from autonomy.errors import UserError
 from autonomy.mavlink_signing import LinkSigning
+from autonomy.mavlink_url import URL_SCHEMES, check_url, serial_device  # noqa: F401 (re-exported)
 from autonomy.scenario import GeoOrigin
 
 WGS84_A_M = 6378137.0
 WGS84_E2 = 6.69437999014e-3
 HALF_PI = 0.5 * math.pi
-URL_SCHEMES = ("udpin", "udpout", "udp", "tcp", "tcpin")
 MAX_HEIGHT_MM = 100_000_000   # 100 km above home: anything higher is a broken report
 MAX_DEPTH_MM = 10_000_000      # 10 km below home
 MAX_DISTANCE_M = 1e7           # from the scenario origin (as the emulator's setpoint limit)
@@ -153,15 +153,6 @@ Inbound = (AutopilotHeartbeat | PositionReport | AttitudeReport | BatteryReport 
            | SunlitReport | CommandAck | StatusText)
 
 
-def check_url(url: str) -> None:
-    scheme, sep, rest = url.partition(":")
-    host, sep2, port = rest.rpartition(":")
-    if not sep or scheme not in URL_SCHEMES or not sep2 or not host or not port.isdigit() \
-            or not 0 <= int(port) <= 65535:
-        raise UserError(f"bad MAVLink URL {url!r}: expected one of "
-                        f"{', '.join(s + ':HOST:PORT' for s in URL_SCHEMES)}")
-
-
 class LocalFrame:
     """WGS-84 lat/lon <-> local east/north metres around the scenario origin (a tangent-plane
     approximation, centimetre-true over a few km)."""
@@ -217,9 +208,12 @@ class MavlinkLink:
     # --- connection -------------------------------------------------------------------------
     def open(self) -> None:
         sysid = self.companion_sysid or self.autopilot_sysid or 1
+        serial = serial_device(self.url)
+        # A serial URL is DEVICE,BAUD (autonomy.mavlink_url); mavutil takes the two apart.
+        device, baud = serial if serial is not None else (self.url, 115200)
         try:
             self.conn = mavutil.mavlink_connection(
-                self.url, source_system=sysid, source_component=self.companion_compid,
+                device, baud=baud, source_system=sysid, source_component=self.companion_compid,
                 dialect="ardupilotmega", autoreconnect=True)
         except (OSError, ValueError) as exc:
             raise UserError(f"cannot open MAVLink link {self.url!r}: {exc}") from None

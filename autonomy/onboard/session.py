@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from autonomy.mavlink_url import is_serial
 from autonomy.onboard.config import OnboardConfig
 from autonomy.onboard.log import EventLog
 from autonomy.onboard.mavlink_link import (AttitudeReport, AutopilotHeartbeat, BatteryReport,
@@ -223,7 +224,10 @@ class Session:
             self.heartbeat_due(t, active=False)
             self.hooks.idle(t)
             if (self.wall_s() - last_reopen > self.config.mavlink.reconnect_period_s
-                    and not self.config.mavlink_url.startswith("udpin")):
+                    and not self.config.mavlink_url.startswith("udpin")
+                    and not is_serial(self.config.mavlink_url)):
+                # (A serial line has no source port to re-announce; reopening it would only
+                # drop bytes in flight.)
                 # A reopened udpout socket has a new source port, and the autopilot answers
                 # only the port it last heard from: tell it at once, not up to a heartbeat
                 # period later (at 1x that, plus its own 1 Hz heartbeat, outlasted a 1 s
