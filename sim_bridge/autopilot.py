@@ -246,6 +246,17 @@ class Autopilot:
             return self._set_mode(FlightMode.LAND, state)
         if c == Cmd.NAV_RETURN_TO_LAUNCH:
             return self._set_mode(FlightMode.RTL, state)
+        if c == Cmd.MISSION_START:
+            # GCS_Mavlink.cpp (Copter) handle_command_mission_start: no first/last item;
+            # AUTO, then start or resume the mission unless it is already running.
+            if p[0] != 0.0 or p[1] != 0.0:
+                return Result.DENIED, []
+            result, extra = self._set_mode(FlightMode.AUTO, state)
+            if result != Result.ACCEPTED:
+                return Result.FAILED, extra
+            if self.mission.state != MissionState.ACTIVE:
+                extra += self.auto.start(state, self.params)
+            return Result.ACCEPTED, extra
         if c == Cmd.DO_SET_MISSION_CURRENT:
             seq = _as_int(p[0])
             if seq is None or not self.mission_protocol.set_current(seq):
