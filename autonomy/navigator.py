@@ -30,155 +30,39 @@ Behaviour (docs/planner.md has the full rules):
 
 from __future__ import annotations
 
-import enum
 import math
 import time
-from dataclasses import dataclass, field, replace
-from functools import cached_property
+from dataclasses import replace
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from autonomy import ahead
 from autonomy.choice import (RANKED_POLICIES, Estimate, candidates, choose, choose_ranked, partition,
                              rollout_ranking, uncertainty)
+from autonomy.energy_rule import SUN_SAMPLES, EnergyRule
+from autonomy.nav_ahead import PlanAhead
+from autonomy.nav_plans import Planning
+from autonomy.nav_types import (EventKind, FleetView, Mode, NavEvent, NavigatorConfig,
+                                NavigatorOutput, NavigatorState, NavigatorStats, PeerView,
+                                TargetView, count_call as _count)
 from autonomy.plan_grid import GridMotionCheck, GridSource
-from autonomy.rrt import (TURN_FRACTIONS, InterceptPlan, MotionCheck, PlanStatus,
-                          WorldMotionCheck, arc_coefficients, cruise_speed_m_s, is_valid,
-                          move_many, plan_intercepts)
+from autonomy.rrt import InterceptPlan, MotionCheck, WorldMotionCheck, cruise_speed_m_s
+from autonomy.safe_flight import (AVOID_CLEARANCE_FACTOR, AVOID_SAMPLE_S, SafeFlight,
+                                  avoid_lookahead_s, closest_approach_m)
 from autonomy.scenario import PlannerSettings
 from autonomy.trajectory import Trajectory
 from autonomy.vehicle import UnicycleCommand, VehicleModel, VehicleState, move
-from autonomy.world import World
 
+__all__ = ["AVOID_CLEARANCE_FACTOR", "AVOID_SAMPLE_S", "PATH_ENDED", "SUN_SAMPLES", "EventKind",
+           "FleetView", "Mode", "NavEvent", "Navigator", "NavigatorConfig", "NavigatorOutput",
+           "NavigatorState", "NavigatorStats", "PeerView", "TargetView", "avoid_lookahead_s",
+           "closest_approach_m", "uav_rng"]
 
 # The replan reason of a path that reached its intercept vertex without the survey.
 PATH_ENDED = "path ended without a visit"
-# Points per step at which the energy-margin rule asks whether the arc is sunlit.
-SUN_SAMPLES = 4
-# Time between the points at which a give-way control's clearance is checked: a UAV at
-# 10 m/s moves 5 m between two, a quarter of the default d_safe.
-AVOID_SAMPLE_S = 0.5
-# The give-way aims for this much more than d_safe over its look-ahead, so that tracking
-# error and a peer's own turns do not eat the separation.
-AVOID_CLEARANCE_FACTOR = 1.25
 
 
-@dataclass(frozen=True)
-class PeerView:
-    """Another UAV as this one knows it (shared over the fleet bus)."""
-
-    uav_id: int
-    east_m: float
-    north_m: float
-    heading_rad: float = 0.0
-    speed_m_s: float = 0.0
-    claim: int | None = None        # target id it pursues
-
-
-@dataclass(frozen=True)
-class FleetView:
-    """Snapshot of the rest of the fleet: the other UAVs, and the shared last visit time per
-    target id (absent: never visited)."""
-
-    peers: tuple[PeerView, ...] = ()
-    last_visit_s: Mapping[int, float] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class TargetView:
-    """A target's observed position now and its predicted trajectory."""
-
-    target_id: int
-    east_m: float
-    north_m: float
-    trajectory: Trajectory
-
-
-@dataclass(frozen=True)
-class NavigatorConfig:
-    track_tolerance_m: float = 25.0      # target this far off its predicted track: replan
-    deviation_tolerance_m: float = 15.0  # UAV this far off its planned path: replan
-    revalidate_period_s: float = 5.0     # re-run the motion check on the rest of the path
-    retry_period_s: float = 1.0          # after a decision found no plan
-
-
-class Mode(enum.Enum):
-    DECIDE = "decide"        # no NN yet (start, or the NN was surveyed)
-    PURSUE = "pursue"        # following the plan to the NN
-    AVOID = "avoid"          # giving way to a smaller-id UAV within d_safe
-    FALLBACK = "fallback"    # no plan found: safe flight, retry later
-
-
-class EventKind(enum.Enum):
-    CHOSE = "chose"                  # a new NN and its plan
-    REPLANNED = "replanned"          # a new plan to the same NN
-    SURVEYED = "surveyed"            # the NN was surveyed
-    PLAN_FAILED = "plan_failed"      # no candidate had a plan: safe flight
-    AVOID_STARTED = "avoid_started"
-    AVOID_ENDED = "avoid_ended"
-
-
-@dataclass(frozen=True)
-class NavEvent:
-    t_s: float
-    kind: EventKind
-    target_id: int | None = None
-    detail: str = ""
-
-
-@dataclass(frozen=True)
-class NavigatorStats:
-    plans: int = 0                              # intercept plans (one per target per call)
-    found: int = 0
-    failures: int = 0                           # plans without an intercept
-    failed_decisions: int = 0                   # decisions where no candidate had a plan
-    nodes: int = 0                              # tree vertices grown (each tree once)
-    plan_times_s: tuple[float, ...] = ()        # per plan: time until it was settled
-    decision_times_s: tuple[float, ...] = ()    # per planner call (a decision: all its
-                                                # candidates; a replan: one target)
-    prepared: int = 0                           # decisions made ahead (plan-ahead)
-    adopted: int = 0                            # of which taken over at the survey
-
-    def plus(self, other: "NavigatorStats") -> "NavigatorStats":
-        """Both calls' counts (a decision prepared ahead adds its own to the UAV's)."""
-        return NavigatorStats(
-            self.plans + other.plans, self.found + other.found,
-            self.failures + other.failures, self.failed_decisions + other.failed_decisions,
-            self.nodes + other.nodes, self.plan_times_s + other.plan_times_s,
-            self.decision_times_s + other.decision_times_s, self.prepared + other.prepared,
-            self.adopted + other.adopted)
-
-    def p(self, q: float, decisions: bool = False) -> float | None:
-        values = self.decision_times_s if decisions else self.plan_times_s
-        return float(np.percentile(values, q)) if values else None
-
-
-@dataclass(frozen=True)
-class NavigatorState:
-    mode: Mode = Mode.DECIDE
-    nn: int | None = None
-    chosen_at_s: float = -math.inf
-    plan: InterceptPlan | None = None
-    plan_track: Trajectory | None = None    # the prediction the plan was made against
-    plan_may_shade: bool = False            # energy-margin rule: the plan crosses shadow
-    checked_at_s: float = -math.inf
-    retry_at_s: float = -math.inf
-    avoiding: tuple[int, ...] = ()
-    stats: NavigatorStats = NavigatorStats()
-    ahead: "ahead.PreparedDecision | None" = None   # the next decision, made ahead
-    ahead_for: InterceptPlan | None = None    # the plan a preparation was last made for
-
-
-@dataclass(frozen=True)
-class NavigatorOutput:
-    command: UnicycleCommand
-    events: tuple[NavEvent, ...]
-    mode: Mode
-    nn: int | None
-
-
-class Navigator:
+class Navigator(PlanAhead):
     def __init__(self, uav_id: int, world, model: VehicleModel, radius_m: float,
                  settings: PlannerSettings, rng: np.random.Generator, *,
                  config: NavigatorConfig = NavigatorConfig(),
@@ -212,6 +96,12 @@ class Navigator:
         self.speed_m_s = cruise_speed_m_s(model, settings)
         self.avoid_lookahead_s = avoid_lookahead_s(self.speed_m_s, model.max_yaw_rate_rad_s,
                                                    settings.d_safe_m, settings.step_s)
+        self.safety = SafeFlight(world, self.check, model, settings, self.speed_m_s,
+                                 self.avoid_lookahead_s)
+        self.energy = EnergyRule(world, model, settings, self.speed_m_s, mission_end_s)
+        self.planning = Planning(world, model, self.radius_m, settings, clock, self.speed_m_s,
+                                 self.check, self._exact, self.margin_rule, self._free,
+                                 self._free_exact, self.energy)
         self.state = NavigatorState()
 
     @classmethod
@@ -237,131 +127,6 @@ class Navigator:
     @property
     def stats(self) -> NavigatorStats:
         return self.state.stats
-
-    def needs_preparation(self) -> bool:
-        """Is a plan being flown whose follow-up decision has not been prepared yet?"""
-        st = self.state
-        return (self.settings.plan_ahead and st.mode is Mode.PURSUE and st.plan is not None
-                and st.plan.found and st.ahead_for is not st.plan)
-
-    def prepare(self, own: VehicleState, fleet: FleetView,
-                targets: Sequence[TargetView]) -> "ahead.PreparedDecision | None":
-        """The decision that will follow the visit the current plan ends in, made now from
-        the plan's end (autonomy.ahead). Reads the navigator's state but changes nothing, so
-        a harness may run it beside `update` (the onboard service does, in another thread);
-        the result counts only once `offer`ed."""
-        st = self.state
-        plan, nn = st.plan, st.nn
-        if plan is None or nn is None:
-            return None
-        start = ahead.start_of(plan, own)
-        if start is None:
-            return None
-        basis = dict(fleet.last_visit_s)
-        view = FleetView(fleet.peers, ahead.assumed_last_visits(basis, nn, start.t_s))
-        # Plans for every candidate the others' claims may leave: the choice among them is
-        # made again at the survey, with the claims and visits of then.
-        ranked = self.settings.policy in RANKED_POLICIES
-        cands = self._candidates(start.t_s, start, view, targets, claims=ranked)
-        events: list[NavEvent] = []
-        decided, plans = self._decide(NavigatorState(), start.t_s, start, view, targets,
-                                      events, rng=self.ahead_rng, cands=cands)
-        tracks = {t.target_id: t.trajectory for t in targets if t.target_id in cands}
-        return ahead.PreparedDecision(plan, start.t_s, start, basis, decided, plans, tracks)
-
-    def offer(self, prepared: "ahead.PreparedDecision | None", plan: InterceptPlan) -> None:
-        """Keep a decision `prepare`d for `plan` (None: the preparation found nothing to do),
-        if that plan is still the one being flown. Its cost counts in the stats either way."""
-        st = self.state
-        if prepared is not None:
-            st = replace(st, stats=st.stats.plus(prepared.decided.stats)
-                         .plus(NavigatorStats(prepared=1)))
-        if st.plan is plan:
-            st = replace(st, ahead=prepared, ahead_for=plan)
-        self.state = st
-
-    def takes_over(self, t_s: float, own: VehicleState, fleet: FleetView,
-                   targets: Sequence[TargetView]) -> bool:
-        """Would an update now take a prepared decision over (the NN surveyed, the preparation
-        holding)? Cheap: no planning; a harness uses it to know the update will be quick."""
-        st = self.state
-        if st.mode is not Mode.PURSUE or st.nn is None:
-            return False
-        seen = fleet.last_visit_s.get(st.nn)
-        if seen is None or seen < st.chosen_at_s:
-            return False
-        return self._takes_over(st, t_s, own, fleet, targets) is not None
-
-    def end_command(self, plan: InterceptPlan, own: VehicleState) -> UnicycleCommand:
-        """What to fly once `plan`'s path is over and no new guidance has come (a decision
-        running late on board): the safe loiter from the plan's end, not its last control held
-        on (which once backed a UAV straight out of D for 12 s at x20)."""
-        end = ahead.start_of(plan, own) if plan.found else None
-        return self._safe_command(end) if end is not None else UnicycleCommand()
-
-    def _takes_over(self, st: NavigatorState, t_s: float, own: VehicleState, fleet: FleetView,
-                    targets: Sequence[TargetView]):
-        """At a real survey (not a yield), the choice among the prepared plans with today's
-        candidates and gammas, as the paper would choose now; None when the preparation does
-        not hold or misses a candidate of now (then the decision is made now)."""
-        prepared, seen = st.ahead, fleet.last_visit_s.get(st.nn)
-        if prepared is None or seen is None or seen < st.chosen_at_s:
-            return None
-        claims = {p.uav_id: p.claim for p in fleet.peers}
-        if not ahead.holds(prepared, st.plan, t_s):
-            return None
-        cands = self._candidates(t_s, own, fleet, targets)
-        if self.settings.policy in RANKED_POLICIES:
-            # The rollout ranks on estimates it made then: take its choice if nothing moved.
-            best = ahead.unchanged_choice(prepared, fleet.last_visit_s, claims, self.uav_id)
-            return best if best is not None and best.target_id in cands else None
-        planned = {p.target_id: p for p in prepared.plans}
-        if not cands or not set(cands) <= set(planned):
-            return None
-        return choose([planned[tid] for tid in cands], self._gammas(t_s, fleet, cands),
-                      self.settings.policy, self.ahead_rng)
-
-    def _adopt(self, st: NavigatorState, t_s: float, own: VehicleState, best,
-               by_id: Mapping[int, TargetView], events: list[NavEvent]) -> NavigatorState:
-        """Take the prepared choice over. Its path is flown on from the old one
-        (`ahead.bridge`: no planning now) when the UAV is where that path has it; otherwise
-        (a survey late or early by a tracked path's lag) the chosen target gets one fresh Alg. 1
-        plan from where the UAV is: a path started away from the UAV leaves the tracker
-        cutting toward it, and near walls that is how a UAV enters a safety zone."""
-        prepared = st.ahead
-        plan = ahead.bridge(st.plan, best.plan, t_s)
-        stats = st.stats.plus(NavigatorStats(adopted=1))
-        track = prepared.tracks[best.target_id]
-        if not ahead.starts_at(plan, own, ahead.ADOPT_TOLERANCE_M):
-            target = by_id.get(best.target_id)
-            track = target.trajectory if target is not None else track
-            began = self.clock()
-            fresh = replace(self._plan(own, track), target_id=best.target_id)
-            stats = _count(stats, (fresh,), self.clock() - began)
-            if fresh.found:
-                plan = fresh
-        return self._chosen(st, t_s, replace(best, plan=plan), track, stats, events, plan,
-                            " (planned ahead)")
-
-    def will_plan(self, t_s: float, own: VehicleState, fleet: FleetView,
-                  targets: Sequence[TargetView]) -> str:
-        """What an update with these inputs would plan, without planning: "decision" (all
-        candidates), "replan" (one target: a replan, or a prepared choice taken over away from
-        its path), or "" (none). On board the planner predicts its state that far ahead."""
-        st = self.state
-        if st.mode is Mode.DECIDE or (st.mode is Mode.FALLBACK and t_s >= st.retry_at_s):
-            return "decision"
-        if st.mode is not Mode.PURSUE or st.nn is None:
-            return ""
-        by_id = {t.target_id: t for t in targets}
-        _, why = self._pursuit_status(st, t_s, own, fleet, by_id, [])
-        if why == "surveyed":
-            best = self._takes_over(st, t_s, own, fleet, targets)
-            if best is None:
-                return "decision"
-            bridged = ahead.bridge(st.plan, best.plan, t_s)
-            return "" if ahead.starts_at(bridged, own, ahead.ADOPT_TOLERANCE_M) else "replan"
-        return "replan" if why else ""
 
     def update(self, t_s: float, own: VehicleState, fleet: FleetView,
                targets: Sequence[TargetView]) -> NavigatorOutput:
@@ -510,113 +275,21 @@ class Navigator:
         return plans, choose_ranked(plans, order, gammas)
 
     def _plan(self, own: VehicleState, trajectory: Trajectory) -> InterceptPlan:
-        return self._plans(own, [trajectory], self.rng)[0]
+        return self.planning.plans(own, [trajectory], self.rng)[0]
 
     def _plans(self, own: VehicleState, trajectories: Sequence[Trajectory],
                rng: np.random.Generator) -> tuple[InterceptPlan, ...]:
-        """Alg. 1 to every trajectory from the current state, one shared tree. With the
-        energy-margin rule, first without the shadow constraint; a target whose shadow-crossing
-        plan the battery cannot afford is planned again in sun only."""
-        if not self.margin_rule:
-            return self._plan_with(self.check, self._exact, own, trajectories, rng)
-        free = self._plan_with(self._free, self._free_exact, own, trajectories, rng)
-        good = [p.found and self.affordable(p, own) for p in free]
-        redo = [tr for tr, g in zip(trajectories, good) if not g]
-        sunny = iter(self._plan_with(self.check, self._exact, own, redo, rng) if redo else ())
-        return tuple(p if g else next(sunny) for p, g in zip(free, good))
-
-    def _plan_with(self, check: MotionCheck, exact: MotionCheck, own: VehicleState,
-                   trajectories: Sequence[Trajectory],
-                   rng: np.random.Generator) -> tuple[InterceptPlan, ...]:
-        plans = plan_intercepts(own, trajectories, self.world, self.model, self.radius_m,
-                                self.settings, rng, is_valid=check, clock=self.clock,
-                                speed_m_s=self.speed_m_s)
-        if plans and plans[0].status is PlanStatus.START_INVALID and check is not exact:
-            # A fast check is conservative: a start inside its margin (e.g. a scenario start
-            # close to a wall) may still be legal. The exact check decides then.
-            plans = plan_intercepts(own, trajectories, self.world, self.model, self.radius_m,
-                                    self.settings, rng, is_valid=exact,
-                                    clock=self.clock, speed_m_s=self.speed_m_s)
-        return plans
+        return self.planning.plans(own, trajectories, rng)
 
     def affordable(self, plan: InterceptPlan, own: VehicleState) -> bool:
-        """Energy-margin rule: the predicted battery at the mission's end (or at the plan's end
-        when the navigator was not told the mission's end) holds `energy_reserve_j`."""
-        return self.predicted_final_j(plan, own) >= self.settings.energy_reserve_j
+        """Energy-margin rule (autonomy.energy_rule): the predicted battery at the mission's
+        end (or at the plan's end when the navigator was not told the mission's end) holds
+        `energy_reserve_j`."""
+        return self.energy.affordable(plan, own)
 
     def predicted_final_j(self, plan: InterceptPlan, own: VehicleState) -> float:
-        """The battery at T if the UAV flies `plan` from `own`'s energy, then (no harvest) out
-        of shadow to the nearest sunlit point, then cruises in sun until T; -inf if it would
-        empty on the way. Each step harvests only if all SUN_SAMPLES points along its arc are
-        sunlit, so a step that grazes a shadow earns nothing: the prediction errs low, as the
-        reserve needs. After the plan the sun's elevation is taken per sun-update period, so a
-        sun that sinks over a long mission lowers the prediction."""
-        energy = float(own.energy_j)
-        cap = self.model.battery_capacity_j
-        steps = plan.path[:-1]
-        if steps:
-            a = np.array([[p.east_m, p.north_m, p.heading_rad, p.speed_m_s, p.yaw_rate_rad_s,
-                           p.t_s] for p in steps])
-            u = (np.arange(SUN_SAMPLES) + 1.0) / SUN_SAMPLES * plan.step_s
-            ca, cb = arc_coefficients(a[:, 3:4], a[:, 4:5], u[None, :])
-            c, s_ = np.cos(a[:, 2:3]), np.sin(a[:, 2:3])
-            px, py = a[:, 0:1] + ca * c + cb * s_, a[:, 1:2] + ca * s_ - cb * c
-            lit = np.zeros(px.shape, dtype=bool)
-            suns: dict[object, list[int]] = {}
-            for i, t in enumerate(a[:, 5]):
-                # The physics takes the sun at the end of each tick: so do the samples.
-                suns.setdefault(self.world.sun_state(float(t) + plan.step_s), []).append(i)
-            for rows in suns.values():
-                t_end = float(a[rows[0], 5]) + plan.step_s
-                pts = np.column_stack([px[rows].ravel(), py[rows].ravel()])
-                lit[rows] = self.world.sunlit(pts, t_end).reshape(len(rows), -1)
-            whole = lit.all(axis=1)
-            for i, p in enumerate(steps):
-                harvest = (self.model.solar.power_w(
-                    self.world.sun_elevation_rad(p.t_s + plan.step_s)) if whole[i] else 0.0)
-                energy = min(cap, energy + (harvest - self.model.power.power_w(p.speed_m_s))
-                             * plan.step_s)
-                if energy <= 0.0:
-                    return -math.inf
-        last = plan.path[-1] if plan.path else None
-        t_end = plan.intercept_t_s if plan.intercept_t_s is not None else own.t_s
-        cruise_w = self.model.power.power_w(self.speed_m_s)
-        if last is not None:
-            out_s = self._time_to_sun_s(last.east_m, last.north_m, t_end)
-            energy -= out_s * cruise_w
-            t_end += out_s
-            if energy <= 0.0:
-                return -math.inf
-        if self.mission_end_s is None:
-            return energy
-        t = t_end
-        sun = self.world.sun
-        period = (sun.update_period_s if sun.fixed is None and sun.varying
-                  else max(1.0, self.mission_end_s - t))
-        while t < self.mission_end_s:
-            # The world's sun is constant over each update period [k P, (k + 1) P).
-            piece_end = min(self.mission_end_s, (math.floor(t / period) + 1.0) * period)
-            if piece_end <= t:
-                piece_end = min(self.mission_end_s, t + period)
-            harvest = self.model.solar.power_w(self.world.sun_elevation_rad(t))
-            energy = min(cap, energy + (harvest - cruise_w) * (piece_end - t))
-            if energy <= 0.0:
-                return -math.inf
-            t = piece_end
-        return energy
-
-    def _time_to_sun_s(self, east_m: float, north_m: float, t_s: float) -> float:
-        """Flight time from a point to the nearest sunlit point of rings 5-160 m around it
-        (0 if sunlit; a half turn added for the heading; inf if no ring has sun)."""
-        here = np.array([[east_m, north_m]])
-        if self.world.sunlit(here, t_s)[0]:
-            return 0.0
-        angles = np.linspace(-math.pi, math.pi, 24, endpoint=False)
-        for r in (5.0, 10.0, 20.0, 40.0, 80.0, 160.0):
-            pts = here + r * np.column_stack([np.cos(angles), np.sin(angles)])
-            if (self.world.sunlit(pts, t_s) & self.world.in_area(pts)).any():
-                return r / self.speed_m_s + math.pi / self.model.max_yaw_rate_rad_s
-        return math.inf
+        """The battery at T if the UAV flies `plan` from `own`'s energy (EnergyRule)."""
+        return self.energy.predicted_final_j(plan, own)
 
     def _replan(self, st: NavigatorState, t_s: float, own: VehicleState,
                 by_id: Mapping[int, TargetView], why: str,
@@ -678,126 +351,22 @@ class Navigator:
 
     def _rest_valid(self, plan: InterceptPlan, t_s: float, may_shade: bool = False,
                     own: VehicleState | None = None) -> bool:
-        """Does the rest of the path (from the step containing t) pass the motion check -- the
-        sun-only one, or for a plan that may cross shadow the buildings-only one plus the
-        energy-margin rule from `own`'s battery?"""
-        rest = [p for p in plan.path[:-1] if p.t_s + plan.step_s > t_s]
-        if not rest:
-            return True
-        a = np.array([[p.east_m, p.north_m, p.heading_rad, p.speed_m_s, p.yaw_rate_rad_s,
-                       p.t_s] for p in rest])
-        check = self._free if may_shade else self.check
-        ok = is_valid(check, a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], a[:, 5],
-                      plan.step_s)
-        if not ok.all():
-            return False
-        if may_shade and own is not None:
-            return self.affordable(replace(plan, path=tuple(rest) + plan.path[-1:]), own)
-        return True
+        return self.planning.rest_valid(plan, t_s, may_shade, own)
 
     def _crosses_shadow(self, plan: InterceptPlan, t_s: float) -> bool:
-        return self.margin_rule and plan.found and not self._rest_valid(plan, t_s)
+        return self.planning.crosses_shadow(plan, t_s)
 
-    # --- safe flight ----------------------------------------------------------------------
-    def _controls(self) -> tuple[np.ndarray, np.ndarray]:
-        v = self.speed_m_s
-        w = self.model.max_yaw_rate_rad_s
-        speeds = np.concatenate([np.repeat([v, -v], len(TURN_FRACTIONS)), [0.0]])
-        rates = np.concatenate([np.tile(np.array(TURN_FRACTIONS) * w, 2), [0.0]])
-        return speeds, rates
-
-    def _valid_controls(self, own: VehicleState) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        speeds, rates = self._controls()
-        n = len(speeds)
-        dt = self.settings.step_s
-        ok = is_valid(self.check, np.full(n, own.east_m), np.full(n, own.north_m),
-                      np.full(n, own.heading_rad), speeds, rates, np.full(n, own.t_s), dt)
-        return speeds, rates, ok
-
+    # --- safe flight (autonomy.safe_flight) -----------------------------------------------
     def _safe_command(self, own: VehicleState) -> UnicycleCommand:
-        """Loiter: a full-rate turn if it stays valid (it stays near, in sun), else the valid
-        control that turns least, else escape toward sunlit open space, else hover."""
-        speeds, rates, ok = self._valid_controls(own)
-        if ok.any():
-            # Prefer the tightest forward turn (a loiter circle), then any valid control.
-            order = sorted(np.flatnonzero(ok),
-                           key=lambda i: (speeds[i] <= 0, -abs(rates[i]), -speeds[i]))
-            i = order[0]
-            return UnicycleCommand(float(speeds[i]), float(rates[i]))
-        return self._escape_command(own)
-
-    @cached_property
-    def _bare_world(self) -> World:
-        """The world without the safety radius: for leaving the safety zone once inside it."""
-        return replace(self.world, safety_radius_m=0.0, _cache={})
+        return self.safety.safe_command(own)
 
     def _escape_command(self, own: VehicleState) -> UnicycleCommand:
-        """In shadow or hemmed in: steer toward the nearest point that is open and sunlit."""
-        angles = np.linspace(-math.pi, math.pi, 24, endpoint=False)
-        for r in (10.0, 20.0, 40.0, 80.0, 160.0):
-            px = own.east_m + r * np.cos(angles)
-            py = own.north_m + r * np.sin(angles)
-            pts = np.column_stack([px, py])
-            ok = self.check(pts, pts + 1e-6, np.full(len(pts), own.t_s))
-            if ok.any():
-                i = int(np.flatnonzero(ok)[0])
-                speeds, rates = self._controls()
-                ex, ey, _ = move_many(np.full(len(speeds), own.east_m),
-                                      np.full(len(speeds), own.north_m),
-                                      np.full(len(speeds), own.heading_rad), speeds, rates,
-                                      self.settings.step_s)
-                # Stay clear of buildings while crossing shadow: only obstacle-free steps.
-                starts = np.column_stack([np.full(len(speeds), own.east_m),
-                                          np.full(len(speeds), own.north_m)])
-                ends = np.column_stack([ex, ey])
-                # Out of D (a late plan, a tracker's swing): steps back toward it count.
-                here_out = self.world.outside_area_m(starts[:1])[0]
-                inside = self.world.outside_area_m(ends) <= here_out + 1e-9
-                free = self.world.obstacle_free(starts, ends) & inside
-                if not free.any():
-                    # Already within the safety radius of a building (a tracked path strays
-                    # by a metre or two): every step from here touches the grown obstacle,
-                    # so hovering would be for ever (a SITL UAV hovered 430 s). Steps that
-                    # stay out of the buildings themselves, toward open space, lead out.
-                    free = self._bare_world.obstacle_free(starts, ends) & inside
-                if free.any():
-                    d = np.hypot(ex - px[i], ey - py[i])
-                    d[~free] = np.inf
-                    j = int(np.argmin(d))
-                    return UnicycleCommand(float(speeds[j]), float(rates[j]))
-        return UnicycleCommand(0.0, 0.0)
+        return self.safety.escape_command(own)
 
     def _avoid_command(self, own: VehicleState, fleet: FleetView,
                        close: tuple[int, ...]) -> UnicycleCommand:
-        """Among the valid controls, the one that, held over the look-ahead while the UAVs we
-        give way to hold their velocities, keeps the largest minimum distance from them (ties:
-        the first, i.e. the fastest forward turn)."""
-        speeds, rates, ok = self._valid_controls(own)
-        if not ok.any():
-            return self._escape_command(own)
-        n = len(speeds)
-        times = np.arange(1, int(math.ceil(self.avoid_lookahead_s / AVOID_SAMPLE_S)) + 1) \
-            * AVOID_SAMPLE_S
-        clearance = np.full(n, np.inf)
-        for tau in times:
-            ex, ey, _ = move_many(np.full(n, own.east_m), np.full(n, own.north_m),
-                                  np.full(n, own.heading_rad), speeds, rates, float(tau))
-            for p in fleet.peers:
-                if p.uav_id in close:
-                    px = p.east_m + p.speed_m_s * tau * math.cos(p.heading_rad)
-                    py = p.north_m + p.speed_m_s * tau * math.sin(p.heading_rad)
-                    clearance = np.minimum(clearance, np.hypot(ex - px, ey - py))
-        clearance[~ok] = -np.inf
-        # Clearance beyond the aim is worth nothing more: among the controls that keep it, the
-        # one that departs least from flying on (forward, least turn); if none keeps it, the
-        # one that keeps the most.
-        aim_m = AVOID_CLEARANCE_FACTOR * self.settings.d_safe_m
-        kept = np.flatnonzero(clearance >= aim_m)
-        if len(kept):
-            i = min(kept, key=lambda j: (speeds[j] <= 0, abs(rates[j]), -speeds[j]))
-        else:
-            i = int(np.argmax(clearance))
-        return UnicycleCommand(float(speeds[i]), float(rates[i]))
+        return self.safety.avoid_command(own, fleet, close)
+
 
     def _out(self, command: UnicycleCommand, events: list[NavEvent]) -> NavigatorOutput:
         return NavigatorOutput(command, tuple(events), self.state.mode, self.state.nn)
@@ -809,45 +378,9 @@ def uav_rng(seed: int, uav_id: int) -> np.random.Generator:
     return np.random.default_rng([seed, uav_id])
 
 
-def avoid_lookahead_s(speed_m_s: float, yaw_rate_rad_s: float, d_safe_m: float,
-                      step_s: float) -> float:
-    """How far ahead the give-way looks: the time a turn at full rate takes to move d_safe
-    sideways off the current course, plus two navigator steps of reaction (the peer's state is
-    up to a step old and the give-way acts from the next step)."""
-    if speed_m_s <= 0.0 or yaw_rate_rad_s <= 0.0:
-        return 2.0 * step_s
-    turn_radius_m = speed_m_s / yaw_rate_rad_s
-    if d_safe_m >= 2.0 * turn_radius_m:
-        turn_s = math.pi / yaw_rate_rad_s
-    else:
-        turn_s = math.acos(1.0 - d_safe_m / turn_radius_m) / yaw_rate_rad_s
-    return turn_s + 2.0 * step_s
-
-
-def closest_approach_m(own: VehicleState, peer: PeerView, horizon_s: float) -> float:
-    """Least distance between two UAVs over [0, horizon] if both hold their velocity."""
-    rx, ry = peer.east_m - own.east_m, peer.north_m - own.north_m
-    vx = peer.speed_m_s * math.cos(peer.heading_rad) - own.speed_m_s * math.cos(own.heading_rad)
-    vy = peer.speed_m_s * math.sin(peer.heading_rad) - own.speed_m_s * math.sin(own.heading_rad)
-    vv = vx * vx + vy * vy
-    tau = 0.0 if vv <= 0.0 else min(max(-(rx * vx + ry * vy) / vv, 0.0), horizon_s)
-    return math.hypot(rx + vx * tau, ry + vy * tau)
-
-
 def _expected_position(point, t_s: float) -> tuple[float, float]:
     """Where the plan puts the UAV at t (within the step that starts at `point`)."""
     dt = max(0.0, t_s - point.t_s)
     x, y, _ = move(point.east_m, point.north_m, point.heading_rad, point.speed_m_s,
                    point.yaw_rate_rad_s, dt)
     return x, y
-
-
-def _count(stats: NavigatorStats, plans: Sequence[InterceptPlan],
-           elapsed_s: float) -> NavigatorStats:
-    """Add one planner call (one tree, one plan per target) to the stats."""
-    found = sum(p.found for p in plans)
-    return replace(stats, plans=stats.plans + len(plans), found=stats.found + found,
-                   failures=stats.failures + len(plans) - found,
-                   nodes=stats.nodes + max((p.nodes for p in plans), default=0),
-                   plan_times_s=stats.plan_times_s + tuple(p.plan_time_s for p in plans),
-                   decision_times_s=stats.decision_times_s + (elapsed_s,))
