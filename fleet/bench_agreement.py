@@ -24,7 +24,6 @@ import io
 import json
 import multiprocessing
 import os
-import re
 import statistics
 import sys
 import tempfile
@@ -79,19 +78,9 @@ def in_process(seed: int, duration_s: float | None) -> float:
     return simulate(scenario, NavigatorPilots(), seed=seed).max_revisit_s
 
 
-def _onboard_counts(logs: Path) -> dict[str, int]:
-    out = dict.fromkeys(_COUNTS, 0)
-    for path in logs.glob("onboard-*.log"):
-        for line in path.read_text(errors="replace").splitlines():
-            if "event=exit" in line:
-                for name in _COUNTS:
-                    m = re.search(rf"\b{name}=(\d+)", line)
-                    out[name] += int(m.group(1)) if m else 0
-    return out
-
-
 def sitl(seed: int, speedup: float, busy: bool, duration_s: float | None,
          work: Path) -> dict:
+    from fleet.bench_sim import onboard_counts
     from fleet.cli_sim import sim_config
     from fleet.launcher import main
 
@@ -105,7 +94,7 @@ def sitl(seed: int, speedup: float, busy: bool, duration_s: float | None,
     report = json.loads((out / "report.json").read_text()) if (out / "report.json").exists() \
         else None
     result = {"exit": code, "load": load_before, "report": report,
-              "counts": _onboard_counts(out / "logs")}
+              "counts": onboard_counts(out / "logs", _COUNTS)}
     return result
 
 

@@ -34,13 +34,13 @@ SCALING_UAVS = (5, 2)           # more cities like city10, with fewer UAVs (full
 _EXIT_COUNTS = ("guard_stops", "guard_slowdowns", "slow_control_loops", "link_losses")
 
 
-def _onboard_counts(logs: Path) -> dict[str, int]:
+def onboard_counts(logs: Path, names: tuple[str, ...] = _EXIT_COUNTS) -> dict[str, int]:
     """Sums of the onboard services' `event=exit` counters (docs/onboard.md)."""
-    out = dict.fromkeys(_EXIT_COUNTS, 0)
+    out = dict.fromkeys(names, 0)
     for path in logs.glob("onboard-*.log"):
         for line in path.read_text(errors="replace").splitlines():
             if "event=exit" in line:
-                for name in _EXIT_COUNTS:
+                for name in names:
                     m = re.search(rf"\b{name}=(\d+)", line)
                     out[name] += int(m.group(1)) if m else 0
     return out
@@ -95,7 +95,7 @@ def _case(name: str, scenario_path: Path | None, speedup: float, quick: bool,
                      f"{sum(m > GUIDED_TIMEOUT_S for m in mx)} of {len(mx)} UAVs exceeded it); "
                      f"{n_sp / len(gaps) / s.duration_s:.1f} setpoints per UAV per sim s; "
                      f"vehicle max lag {max(lags) if lags else 0:.2f} s")
-    counts = _onboard_counts(work / name / "logs")
+    counts = onboard_counts(work / name / "logs")
     lines.append("  onboard: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     return lines
 
