@@ -382,3 +382,5 @@ planner:
   rollout_detour: 1.3
   target_knowledge: known
   target_fix_period_s: 10.0
+  plan_ahead: false
+  reverse_penalty_m: 5.0
