@@ -17,7 +17,7 @@ from autonomy.vehicle import UnicycleCommand, VehicleState
 
 class PlanAhead:
     """The plan-ahead half of the navigator's public protocol (`needs_preparation`, `prepare`,
-    `offer`, `takes_over`, `will_plan`, `end_command`)."""
+    `offer`, `takes_over`, `will_plan`)."""
 
     def needs_preparation(self) -> bool:
         """Is a plan being flown whose follow-up decision has not been prepared yet?"""
@@ -72,13 +72,6 @@ class PlanAhead:
         if seen is None or seen < st.chosen_at_s:
             return False
         return self._takes_over(st, t_s, own, fleet, targets) is not None
-
-    def end_command(self, plan: InterceptPlan, own: VehicleState) -> UnicycleCommand:
-        """What to fly once `plan`'s path is over and no new guidance has come (a decision
-        running late on board): the safe loiter from the plan's end, not its last control held
-        on (which once backed a UAV straight out of D for 12 s at x20)."""
-        end = ahead.start_of(plan, own) if plan.found else None
-        return self._safe_command(end) if end is not None else UnicycleCommand()
 
     def _takes_over(self, st: NavigatorState, t_s: float, own: VehicleState, fleet: FleetView,
                     targets: Sequence[TargetView]):

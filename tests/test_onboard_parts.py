@@ -258,9 +258,6 @@ def test_planner_worker_decides_and_hands_guidance_over_at_its_planned_time(plan
         assert hold.from_s == 10.0 and hold.command == UnicycleCommand() and hold.claim is None
         assert slot.take(chosen.from_s - 0.01) is hold
     assert slot.take(chosen.from_s) is chosen and slot.pending is None
-    # Past the plan's end the loop flies a safe loiter from its end, not a hover or the last
-    # control held on.
-    assert chosen.command != UnicycleCommand()
     assert worker.updates == 1
     # As a thread: planning while started, the watchdog beaten, gone when stopped.
     worker.start()

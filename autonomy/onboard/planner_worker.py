@@ -45,8 +45,8 @@ PREPARATION_YIELD_S = 0.0005
 LEAD_WINDOW = 8                  # updates the planning lead is estimated over
 LEAD_MARGIN = 1.5
 # Wall seconds an update of each kind is taken to need before any was timed: a decision plans
-# every candidate, a replan one target, an update none.
-LEAD_DEFAULT_WALL_S = {"decision": 0.7, "replan": 0.1, "update": 0.005}
+# every candidate; any other update (a replan included) is timed as one kind.
+LEAD_DEFAULT_WALL_S = {"decision": 0.7, "update": 0.005}
 PLANNER_PERIOD_S = DEFAULT_DT_S  # navigator updates (vehicle s), as in `sunpatrol simulate`
 
 
@@ -87,7 +87,6 @@ class PlannerWorker:
         # Plan-ahead: one preparation at a time, in its own thread (its CPU clock is its own).
         self._ahead = ThreadPoolExecutor(max_workers=1, thread_name_prefix=PREPARATION_THREAD)
         self._preparing: tuple[Future, object] | None = None
-        self._end: tuple[object, UnicycleCommand] = (None, UnicycleCommand())
         self.live_decisions = 0         # decisions made at the survey (nothing prepared held)
         self.prepare_errors = 0
 
@@ -158,14 +157,15 @@ class PlannerWorker:
         watching = self.fleet.open_visit_ids() | {
             tid for tid, end in last.items() if end >= now - 1.5 * VISIT_PUBLISH_PERIOD_S}
         last.update({tid: now for tid in watching})
-        # What will this update plan? Judged now, from the report brought up to now: a replan
-        # (one target, ~50 ms of wall time, a second of flight at x20) must start where the
-        # vehicle will be when it is done, not where it was (replans planned "now" started in
-        # the past and the tracker trailed every new path).
+        # Will this update decide (plan every candidate)? Judged now, from the report brought
+        # up to now. A replan (one target) is planned from the report as a plain update is:
+        # giving replans their own lead, from a state predicted along the command, flew the
+        # SITL agreement test 40 % worse (docs/performance.md), so it was taken back.
         kind = self.navigator.will_plan(now, self._predicted(rep, cmd, now),
                                         FleetView(self.fleet.peers(now), last),
                                         self.fleet.targets(now))
-        lead = self._lead_s(kind or "update")
+        kind = "decision" if kind == "decision" else "update"
+        lead = self._lead_s(kind)
         # Never back in time: a plan made for t_nav must not be judged at an earlier time.
         t_nav = max(now + lead, self._last_t_nav)
         self._last_t_nav = t_nav
@@ -185,7 +185,6 @@ class PlannerWorker:
         self._collect_preparation()
         began = self.wall_s()
         adopted_before = self.navigator.stats.adopted
-        plans_before = self.navigator.stats.plans
         out = self.navigator.update(t_nav, own, fleet, targets)
         took = self.wall_s() - began
         adopted = self.navigator.stats.adopted > adopted_before
@@ -193,8 +192,6 @@ class PlannerWorker:
         if kinds & {"chose", "plan_failed"} and not adopted:
             self._durations["decision"].append(took)
             self.live_decisions += 1
-        elif "replanned" in kinds or (adopted and self.navigator.stats.plans > plans_before):
-            self._durations["replan"].append(took)
         else:
             self._durations["update"].append(took)
         self.updates += 1
@@ -203,12 +200,7 @@ class PlannerWorker:
         plan = st.plan if st.mode is Mode.PURSUE else None
         claim = self.navigator.claim
         intercept = st.plan.intercept_t_s if (claim is not None and st.plan) else None
-        # Past the plan's end (a survey later than planned, a decision overrunning its lead)
-        # the control loop flies this: a safe loiter from the plan's end.
-        if plan is not None and self._end[0] is not plan:
-            self._end = (plan, self.navigator.end_command(plan, own))
-        command = out.command if plan is None else self._end[1]
-        self.slot.offer(Guidance(t_nav, plan, command, out.mode, out.nn, claim,
+        self.slot.offer(Guidance(t_nav, plan, out.command, out.mode, out.nn, claim,
                                  intercept if intercept is not None else t_nav))
         for e in out.events:
             self.log.info("nav_" + e.kind.value, t_s=e.t_s, target=e.target_id,
