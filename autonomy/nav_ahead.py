@@ -17,7 +17,7 @@ from autonomy.vehicle import UnicycleCommand, VehicleState
 
 class PlanAhead:
     """The plan-ahead half of the navigator's public protocol (`needs_preparation`, `prepare`,
-    `offer`, `takes_over`, `will_plan`)."""
+    `offer`, `will_plan`)."""
 
     def needs_preparation(self) -> bool:
         """Is a plan being flown whose follow-up decision has not been prepared yet?"""
@@ -60,18 +60,6 @@ class PlanAhead:
         if st.plan is plan:
             st = replace(st, ahead=prepared, ahead_for=plan)
         self.state = st
-
-    def takes_over(self, t_s: float, own: VehicleState, fleet: FleetView,
-                   targets: Sequence[TargetView]) -> bool:
-        """Would an update now take a prepared decision over (the NN surveyed, the preparation
-        holding)? Cheap: no planning; a harness uses it to know the update will be quick."""
-        st = self.state
-        if st.mode is not Mode.PURSUE or st.nn is None:
-            return False
-        seen = fleet.last_visit_s.get(st.nn)
-        if seen is None or seen < st.chosen_at_s:
-            return False
-        return self._takes_over(st, t_s, own, fleet, targets) is not None
 
     def _takes_over(self, st: NavigatorState, t_s: float, own: VehicleState, fleet: FleetView,
                     targets: Sequence[TargetView]):

@@ -62,31 +62,30 @@ class BusyLoad:
             p.join(timeout=5.0)
 
 
-OVERRIDES: tuple[str, ...] = ()     # planner.KEY=VALUE for both harnesses (main's --set)
-
-
-def _scenario(scenario, duration_s: float | None):
+def _scenario(scenario, duration_s: float | None, overrides: tuple[str, ...]):
+    """The scenario with planner.KEY=VALUE overrides (both harnesses) and the duration."""
     from autonomy.scenario_load import with_overrides
-    s = with_overrides(scenario, OVERRIDES)
+    s = with_overrides(scenario, overrides)
     return s if duration_s is None else dataclasses.replace(s, duration_s=duration_s)
 
 
-def in_process(seed: int, duration_s: float | None) -> float:
+def in_process(seed: int, duration_s: float | None, overrides: tuple[str, ...]) -> float:
     from autonomy.mission import NavigatorPilots, simulate
     from fleet.cli_sim import sim_config
-    scenario = _scenario(sim_config(None).scenario, duration_s)
+    scenario = _scenario(sim_config(None).scenario, duration_s, overrides)
     return simulate(scenario, NavigatorPilots(), seed=seed).max_revisit_s
 
 
-def sitl(seed: int, speedup: float, busy: bool, duration_s: float | None,
-         work: Path) -> dict:
+def sitl(seed: int, speedup: float, busy: bool, duration_s: float | None, work: Path,
+         overrides: tuple[str, ...]) -> dict:
     from fleet.bench_sim import onboard_counts
     from fleet.cli_sim import sim_config
     from fleet.launcher import main
 
     out = work / f"sim-{seed}-x{speedup:g}-{'busy' if busy else 'quiet'}"
     config = sim_config(None, out=out, speedup=speedup, seed=seed, tlog=True, plots=False)
-    config = dataclasses.replace(config, scenario=_scenario(config.scenario, duration_s))
+    config = dataclasses.replace(config, scenario=_scenario(config.scenario, duration_s,
+                                                            overrides))
     config = dataclasses.replace(config, progress_stream=io.StringIO(), show_progress=False)
     load_before = os.getloadavg()[0]
     with BusyLoad(busy):
@@ -99,12 +98,12 @@ def sitl(seed: int, speedup: float, busy: bool, duration_s: float | None,
 
 
 def _case_lines(seeds, speedup: float, busy: bool, duration_s, work: Path,
-                inproc: dict[int, float]) -> list[str]:
+                inproc: dict[int, float], overrides: tuple[str, ...]) -> list[str]:
     rows, sitl_values, ratios = [], [], []
     gaps_p99, gaps_max, shadow, building, hovers, setpoints = [], [], 0, 0, 0, 0
     adopted = live = 0
     for seed in seeds:
-        r = sitl(seed, speedup, busy, duration_s, work)
+        r = sitl(seed, speedup, busy, duration_s, work, overrides)
         rep = r["report"]
         if rep is None:
             rows.append(f"    seed {seed}: no report (exit {r['exit']})")
@@ -147,15 +146,16 @@ def _case_lines(seeds, speedup: float, busy: bool, duration_s, work: Path,
     return lines
 
 
-def measure(seeds, speedups, loads, duration_s: float | None) -> list[str]:
-    inproc = {seed: in_process(seed, duration_s) for seed in seeds}
+def measure(seeds, speedups, loads, duration_s: float | None,
+            overrides: tuple[str, ...] = ()) -> list[str]:
+    inproc = {seed: in_process(seed, duration_s, overrides) for seed in seeds}
     lines = [f"agreement: reference-2uav, seeds {seeds[0]}-{seeds[-1]}, in-process max revisit "
              + ", ".join(f"{inproc[s]:.1f}" for s in seeds) + " s"]
     with tempfile.TemporaryDirectory(prefix="sunpatrol-bench-agreement-") as tmp:
         for speedup in speedups:
             for load in loads:
                 lines += _case_lines(seeds, speedup, load == "busy", duration_s, Path(tmp),
-                                     inproc)
+                                     inproc, overrides)
     return lines
 
 
@@ -184,10 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="planner.KEY=VALUE",
                         help="a planner setting for both harnesses (repeatable)")
     args = parser.parse_args(argv)
-    global OVERRIDES
-    OVERRIDES = tuple(args.set)
     began = time.perf_counter()
-    for line in measure(args.seeds, args.speedup, args.load, args.duration):
+    for line in measure(args.seeds, args.speedup, args.load, args.duration, tuple(args.set)):
         print(line, flush=True)
     print(f"[agreement: {time.perf_counter() - began:.1f} s]")
     return 0
